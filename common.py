@@ -1,0 +1,185 @@
+"""Small helpers shared by every module: user-facing errors, typed config from YAML, atomic writes.
+
+- `UserError` is what a *user* mistake raises (bad path, bad key, missing optional library,
+  unreachable robot). `cli.py` catches it, prints its one-sentence message and exits with status 2.
+  A bug still raises an ordinary exception with its traceback.
+- `from_dict(cls, d)` builds a (possibly nested) dataclass from a plain dict read with
+  `yaml.safe_load`; an unknown key or a wrong type is a `UserError` naming the key and the
+  allowed ones. No `eval`, no `_target_`.
+- `atomic_write_bytes` / `atomic_path` write to a temporary name in the same folder and rename,
+  so an interrupted run never leaves a half-written file under the final name.
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import tempfile
+import types
+import typing
+from pathlib import Path
+from typing import Any, Iterator
+
+
+class UserError(Exception):
+    """A mistake the user can fix; the message is one sentence saying what is wrong and what to do."""
+
+
+def _check_type(value: Any, tp: Any, where: str) -> Any:
+    """Return `value` converted to the annotated type `tp`, or raise UserError naming `where`."""
+    origin = typing.get_origin(tp)
+    if tp is Any:
+        return value
+    if origin is typing.Union or origin is types.UnionType:
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _check_type(value, a, where)
+            except UserError:
+                pass
+        raise UserError(f"config key '{where}' has value {value!r}, which is not of type {tp}; fix it in the YAML or --set.")
+    if origin is typing.Literal:
+        allowed = typing.get_args(tp)
+        if value not in allowed:
+            raise UserError(f"config key '{where}' is {value!r}; allowed values are {', '.join(map(repr, allowed))}.")
+        return value
+    if origin in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            raise UserError(f"config key '{where}' must be a list, got {value!r}.")
+        args = typing.get_args(tp)
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(args) != len(value):
+                raise UserError(f"config key '{where}' must have {len(args)} entries, got {len(value)}.")
+            items = [_check_type(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args))]
+        else:
+            a = args[0] if args else Any
+            items = [_check_type(v, a, f"{where}[{i}]") for i, v in enumerate(value)]
+        return tuple(items) if origin is tuple else items
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise UserError(f"config key '{where}' must be a mapping, got {value!r}.")
+        return dict(value)
+    if dataclasses.is_dataclass(tp):
+        if dataclasses.is_dataclass(value) and isinstance(value, tp):
+            return value
+        if not isinstance(value, dict):
+            raise UserError(f"config section '{where}' must be a mapping, got {value!r}.")
+        return from_dict(tp, value, prefix=where)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise UserError(f"config key '{where}' must be true or false, got {value!r}.")
+    if tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise UserError(f"config key '{where}' must be a number, got {value!r}.")
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise UserError(f"config key '{where}' must be an integer, got {value!r}.")
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise UserError(f"config key '{where}' must be a string, got {value!r}.")
+    return value
+
+
+def from_dict(cls: type, d: dict | None, prefix: str = "") -> Any:
+    """Build dataclass `cls` from dict `d`; unknown keys and wrong types are UserErrors naming the key."""
+    d = d or {}
+    if not isinstance(d, dict):
+        raise UserError(f"config section '{prefix or cls.__name__}' must be a mapping, got {d!r}.")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - set(fields))
+    if unknown:
+        where = f"{prefix}.{unknown[0]}" if prefix else unknown[0]
+        raise UserError(f"unknown config key '{where}'; allowed keys{' in ' + prefix if prefix else ''} are: {', '.join(fields)}.")
+    kwargs = {k: _check_type(v, hints[k], f"{prefix}.{k}" if prefix else k) for k, v in d.items()}
+    try:
+        return cls(**kwargs)
+    except ValueError as e:  # __post_init__ validation of values
+        raise UserError(f"invalid config{' section ' + prefix if prefix else ''}: {e}") from None
+
+
+def to_dict(obj: Any) -> Any:
+    """Dataclass (nested) -> plain dict of builtins, the inverse of `from_dict` (tuples become lists)."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (list, tuple)):
+        return [to_dict(v) for v in obj]
+    return obj
+
+
+def parse_override(s: str) -> tuple[list[str], Any]:
+    """'section.key=value' -> (['section', 'key'], value parsed as YAML scalar)."""
+    import yaml
+
+    if "=" not in s:
+        raise UserError(f"override '{s}' is not of the form section.key=value.")
+    key, raw = s.split("=", 1)
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError:
+        value = raw
+    return key.strip().split("."), value
+
+
+def load_yaml(path: str | os.PathLike) -> dict:
+    """Read a YAML mapping, with user-facing errors for a missing file or bad syntax."""
+    import yaml
+
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"config file '{p}' does not exist; pass an existing YAML file.")
+    try:
+        d = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as e:
+        raise UserError(f"config file '{p}' is not valid YAML ({str(e).splitlines()[0]}); fix its syntax.") from None
+    if d is None:
+        return {}
+    if not isinstance(d, dict):
+        raise UserError(f"config file '{p}' must contain a mapping of sections, not {type(d).__name__}.")
+    return d
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside `path`; on success it is renamed onto `path`, on error removed."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    tmp = Path(tmp)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write `data` to `path` atomically (temporary file + rename)."""
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write `text` to `path` atomically (temporary file + rename)."""
+    atomic_write_bytes(path, text.encode())
+
+
+def require(module: str, package: str, purpose: str) -> Any:
+    """Import an optional library or raise a UserError naming the pip package to install."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise UserError(f"{purpose} needs the optional package '{package}'; install it with `pip install {package}` "
+                        f"(or `pip install -r requirements-robot.txt`).") from None
