@@ -1,0 +1,33 @@
+# Default ForeTac-VLA configuration: the size that meets the speed targets on 2 CPU cores.
+# Every key is documented on its dataclass in foretac.py (ModelConfig, TrainConfig, EvalConfig).
+device: auto
+model:
+  variant: foretac
+  image_size: 64
+  n_cams: 2
+  width: 128
+  n_heads: 4
+  patch_size: 16
+  vit_layers: 2
+  vl_layers: 2
+  tactile_history: 10
+  tactile_tokens: 4
+  forecast_offsets: [5, 10, 15, 20]
+  forecaster_layers: 2
+  forecast_loss_weight: 1.0
+  curriculum_switch: 0.75
+  horizon: 20
+  expert_width: 128
+  expert_layers: 2
+  flow_steps: 10
+  lora_rank: 0
+train:
+  steps: 3000
+  batch_size: 32
+  lr: 3.0e-4
+  warmup_steps: 200
+  grad_clip: 1.0
+  seed: 0
+eval:
+  replan: 10
+  trials: 20

@@ -1,0 +1,808 @@
+"""ForeTac-VLA: a tactile-vision-language-action policy with bidirectional cross-attention and
+multi-step tactile forecasting (paper: ../shared/paper/foretac-vla.tex, Sec. III, Fig. 1).
+
+The blocks come first, the whole model (`ForeTacVLA`) last, in the order of Fig. 1:
+
+    images (ext, wrist) ─> VisionEncoder ─┐
+    instruction ─> Tokenizer ─> embed     ├─> VLBackbone ─> z_VL           (Eq. 1)
+    state ─> 256-bin tokens ─> embed ─────┘
+    tactile [K=10, 2, 7, 4] ─> TactileEncoder ─> z_Tac
+    z_VL, z_Tac ─> BidirectionalFusion ─> z_VL,r  z_Tac,r                  (Eqs. 3-4)
+    [z_Tac,r; z_VL,r] ─> TactileForecaster ─> ΔT̂ at +5/+10/+15/+20,
+                          T̂ = T_t + ΔT̂                                     (Eqs. 5-7)
+    T̂ (or the ground truth early in training) ─> FutureTactileEncoder ─> z_future
+    z_prefix = [z_VL,r; z_future]                                          (Eq. 2)
+    z_prefix, noisy chunk x_t, time t ─> ActionExpert ─> velocity          (flow matching)
+
+Design choices and deviations from the paper (each repeated where it is implemented):
+- The backbone is a *tiny* ViT + hashed word tokenizer trained from scratch, a stand-in for π0.5's
+  SigLIP + PaliGemma (~3 B parameters), so that the model trains on a laptop CPU and nothing is
+  downloaded. The token layout follows π0.5: image tokens, then language tokens, then the robot
+  state discretized into 256 bins over [-1, 1] as tokens after the instruction.
+- The action expert cross-attends to the prefix (π0's expert attends to the prefix through a shared
+  attention over the concatenated sequence; with a separate small expert, cross-attention is the
+  equivalent that lets the prefix's keys/values be computed once per `sample_actions` call).
+- Flow matching follows π0/π0.5: t=1 is noise, t=0 is data, x_t = t·ε + (1−t)·a, target velocity
+  u = ε − a, t ~ 0.999·Beta(1.5, 1) + 0.001, Euler from t=1 to t=0 in 10 steps; time enters through
+  adaptive RMSNorm (scale, shift and a residual gate per sub-layer), as in π0.5.
+- The paper does not specify the future tactile encoder; ours encodes each horizon's state and its
+  change from the current frame (mirroring the tactile encoder's absolute + change input) into one
+  token per horizon, plus a learned horizon embedding.
+- After the curriculum switch the action loss back-propagates into the forecaster through the
+  predicted states (the paper does not say whether they are detached; we keep the graph whole so
+  the forecaster also learns what the policy needs).
+- LoRA adapters subclass `nn.Linear`, so base weights keep their names and a checkpoint without
+  adapters loads into a model with them.
+
+Tensor axis glossary (used in the shape comments):
+    B  batch                     V  camera views (2: external, wrist)
+    Hi, Wi  image height, width  P  patches per view
+    L  token sequence length     D  model width           E  action-expert width
+    K  tactile history (10)      F  fingers / pads (2: left, right); a pad is 7 rows × 4 columns
+    O  forecast offsets (4: +5, +10, +15, +20)
+    H  action chunk horizon (20) A  action dim (7)        S  state dim (7)
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Sequence
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from common import UserError, atomic_path, from_dict, load_yaml, parse_override, to_dict
+
+VARIANTS = ("foretac", "vla", "film", "gate", "concat", "cross", "cross_forecast")
+TACTILE_SHAPE = (2, 7, 4)  # F pads × 7 rows (along the finger) × 4 columns (across it), TSF-85
+CHECKPOINT_FORMAT = 1
+
+
+# =============================================================================================
+# Configuration
+# =============================================================================================
+@dataclass
+class ModelConfig:
+    """Everything that decides the network's structure and its loss.
+
+    variant: which model of the paper's Tables I/II is built (same code path for all):
+        foretac         bidirectional cross-attention + forecasting (the paper's model)
+        vla             no tactile input at all (the fine-tuned VLA baseline)
+        film            tactile features modulate z_VL by FiLM (TacFiLM-style baseline)
+        gate            tactile tokens appended to the prefix, scaled by a contact-aware gate (TacVLA-style)
+        concat          tactile tokens appended to the prefix (Table II, row 2)
+        cross           z_VL attends to z_Tac only, no forecasting (Table II, row 3)
+        cross_forecast  z_VL attends to z_Tac + forecasting (Table II, row 4)
+    """
+
+    variant: Literal["foretac", "vla", "film", "gate", "concat", "cross", "cross_forecast"] = "foretac"
+    # --- observation layout ---
+    image_size: int = 64  # square RGB images, uint8
+    n_cams: int = 2  # external + wrist (paper Sec. IV-A)
+    state_dim: int = 7  # 6 joint positions + gripper opening
+    action_dim: int = 7  # 6 joint-position targets + gripper command
+    # --- backbone (stand-in for π0.5's SigLIP + PaliGemma) ---
+    width: int = 128  # D, the width of every prefix token
+    n_heads: int = 4
+    patch_size: int = 16  # 64/16 -> 4×4 = 16 tokens per view; each patch's pixels are linearly embedded
+    vit_layers: int = 2  # per-view ViT blocks
+    vl_layers: int = 2  # blocks over [z_vis; z_lan+pro] (Eq. 1)
+    vocab_size: int = 1024  # hashed word buckets; 0 is padding
+    max_text_tokens: int = 12
+    state_bins: int = 256  # π0.5 discretizes the normalized state into 256 bins over [-1, 1]
+    mlp_ratio: int = 4
+    # --- tactile (Sec. III-A) ---
+    tactile_history: int = 10  # K
+    tactile_tokens: int = 4  # tokens the tactile MLP emits
+    tactile_hidden: int = 256
+    # --- forecaster (Sec. III-C) ---
+    forecast_offsets: tuple[int, ...] = (5, 10, 15, 20)  # O, in control steps at 60 Hz
+    forecaster_layers: int = 2
+    forecast_loss_weight: float = 1.0  # weight of the ΔT MSE against the flow-matching MSE
+    curriculum_switch: float = 0.75  # fraction of training that uses ground-truth future tokens (Sec. III-D)
+    # --- action expert (flow matching) ---
+    horizon: int = 20  # H, action chunk length at 60 Hz (1/3 s)
+    expert_width: int = 128  # E
+    expert_layers: int = 2
+    flow_steps: int = 10  # Euler steps at inference
+    # --- LoRA (Sec. III-D); 0 means full fine-tuning ---
+    lora_rank: int = 0
+    lora_alpha: float = 16.0
+
+    def __post_init__(self) -> None:
+        bad = []
+        if self.image_size % self.patch_size:
+            bad.append(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
+        if self.width % self.n_heads or self.expert_width % self.n_heads:
+            bad.append(f"width {self.width} and expert_width {self.expert_width} must be multiples of n_heads {self.n_heads}")
+        if not 0.0 <= self.curriculum_switch <= 1.0:
+            bad.append(f"curriculum_switch {self.curriculum_switch} must lie in [0, 1]")
+        if self.tactile_history < 1 or self.horizon < 1 or self.flow_steps < 1:
+            bad.append("tactile_history, horizon and flow_steps must be at least 1")
+        if not self.forecast_offsets or any(o < 1 for o in self.forecast_offsets):
+            bad.append(f"forecast_offsets {self.forecast_offsets} must be positive step offsets")
+        if self.lora_rank < 0:
+            bad.append(f"lora_rank {self.lora_rank} must be >= 0")
+        if bad:
+            raise ValueError("; ".join(bad))
+
+    # Which pieces a variant has; one place, read by the model and the tests.
+    @property
+    def uses_tactile(self) -> bool:
+        return self.variant != "vla"
+
+    @property
+    def uses_forecast(self) -> bool:
+        return self.variant in ("foretac", "cross_forecast")
+
+
+@dataclass
+class TrainConfig:
+    """Optimization. AdamW, linear warmup then cosine decay to `min_lr_ratio`·lr, gradient clipping."""
+
+    steps: int = 3000
+    batch_size: int = 32
+    lr: float = 3e-4
+    min_lr_ratio: float = 0.1
+    weight_decay: float = 0.01
+    warmup_steps: int = 200
+    grad_clip: float = 1.0
+    seed: int = 0
+    val_fraction: float = 0.1  # episodes held out for validation loss and forecast MAE
+    log_every: int = 20
+    val_every: int = 500
+    ckpt_every: int = 500
+    val_batches: int = 8
+    init: str | None = None  # checkpoint to initialize from (e.g. a trained `vla`), LoRA applies on top
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.batch_size < 1:
+            raise ValueError(f"steps ({self.steps}) and batch_size ({self.batch_size}) must be at least 1")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction {self.val_fraction} must lie in [0, 1)")
+
+
+@dataclass
+class EvalConfig:
+    """Closed-loop evaluation in the simulator."""
+
+    replan: int = 10  # query the policy every `replan` steps and execute its chunk in between
+    trials: int = 20
+    seed: int = 1_000_000  # evaluation seeds start here; collection seeds stay far below it
+
+    def __post_init__(self) -> None:
+        if self.replan < 1:
+            raise ValueError(f"replan {self.replan} must be at least 1")
+
+
+@dataclass
+class Config:
+    """The whole configuration; YAML sections `model`, `train`, `eval` and the top-level `device`."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+
+
+def load_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -> Config:
+    """Read a YAML config (defaults when `path` is None) and apply "section.key=value" overrides.
+
+    An unknown key or a value of the wrong type raises `UserError` naming the key.
+    """
+    d = load_yaml(path) if path is not None else {}
+    for ov in overrides:
+        keys, value = parse_override(ov)
+        node = d
+        for k in keys[:-1]:
+            node = node.setdefault(k, {})
+            if not isinstance(node, dict):
+                raise UserError(f"override '{ov}' descends into '{k}', which is not a section.")
+        node[keys[-1]] = value
+    return from_dict(Config, d)
+
+
+def resolve_device(name: str) -> torch.device:
+    """'auto' -> cuda when present, else cpu; 'cuda' without a GPU is a user error."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise UserError("device 'cuda' was asked for but no CUDA GPU is available; use --device cpu or auto.")
+    return torch.device(name)
+
+
+# =============================================================================================
+# Small building blocks
+# =============================================================================================
+class LoRALinear(nn.Linear):
+    """nn.Linear with a low-rank adapter: y = W x + b + (α/r)·B A x, with B zero-initialized.
+
+    The base weight keeps the name `weight`, so a checkpoint without adapters loads unchanged, and
+    at initialization the output equals the base layer's (B = 0).
+    """
+
+    def __init__(self, in_features: int, out_features: int, bias: bool = True, rank: int = 8, alpha: float = 16.0):
+        super().__init__(in_features, out_features, bias=bias)
+        self.rank, self.scale = rank, alpha / rank
+        self.lora_A = nn.Parameter(torch.randn(rank, in_features) / math.sqrt(in_features))
+        self.lora_B = nn.Parameter(torch.zeros(out_features, rank))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return super().forward(x) + self.scale * F.linear(F.linear(x, self.lora_A), self.lora_B)
+
+
+def apply_lora(module: nn.Module, rank: int, alpha: float) -> None:
+    """Swap every nn.Linear below `module` for a LoRALinear and freeze the base weights (in place)."""
+    for name, child in list(module.named_children()):
+        if isinstance(child, nn.Linear) and not isinstance(child, LoRALinear):
+            lora = LoRALinear(child.in_features, child.out_features, child.bias is not None, rank, alpha)
+            lora.to(child.weight.device)
+            lora.weight.data.copy_(child.weight.data)
+            if child.bias is not None:
+                lora.bias.data.copy_(child.bias.data)
+            setattr(module, name, lora)
+        else:
+            apply_lora(child, rank, alpha)
+    for name, p in module.named_parameters():
+        p.requires_grad = "lora_" in name
+
+
+class Attention(nn.Module):
+    """Multi-head attention; self-attention when `ctx` is None, cross-attention otherwise.
+
+    `mask` is a bool key mask [B, Lk] (True = attend). `kv` lets a caller pass keys/values computed
+    once (`project_kv`) and reuse them, as the action expert does across integration steps.
+    """
+
+    def __init__(self, dim: int, n_heads: int, ctx_dim: int | None = None):
+        super().__init__()
+        ctx_dim = ctx_dim or dim
+        self.n_heads = n_heads
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(ctx_dim, 2 * dim)
+        self.out = nn.Linear(dim, dim)
+
+    def project_kv(self, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        B, L, _ = ctx.shape
+        k, v = self.kv(ctx).view(B, L, 2, self.n_heads, -1).permute(2, 0, 3, 1, 4)  # 2 × [B, heads, L, D/heads]
+        return k, v
+
+    def forward(self, x: torch.Tensor, ctx: torch.Tensor | None = None, mask: torch.Tensor | None = None,
+                kv: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        B, L, D = x.shape
+        q = self.q(x).view(B, L, self.n_heads, -1).transpose(1, 2)  # [B, heads, L, D/heads]
+        k, v = kv if kv is not None else self.project_kv(x if ctx is None else ctx)
+        attn_mask = None if mask is None else mask[:, None, None, :]  # [B, 1, 1, Lk]
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)  # [B, heads, L, D/heads]
+        return self.out(y.transpose(1, 2).reshape(B, L, D))  # [B, L, D]
+
+
+class MLP(nn.Sequential):
+    def __init__(self, dim: int, hidden: int, out: int | None = None):
+        super().__init__(nn.Linear(dim, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, out or dim))
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block (self-attention + MLP), used by the ViT, the VL backbone and the forecaster."""
+
+    def __init__(self, dim: int, n_heads: int, mlp_ratio: int):
+        super().__init__()
+        self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.attn = Attention(dim, n_heads)
+        self.mlp = MLP(dim, mlp_ratio * dim)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        x = x + self.attn(self.norm1(x), mask=mask)
+        return x + self.mlp(self.norm2(x))
+
+
+class CrossBlock(nn.Module):
+    """z_q ← z_q + CrossAttn(Q=LN(z_q), K=V=LN(z_kv)), then + MLP: the refinement of Eqs. (3)-(4)."""
+
+    def __init__(self, dim: int, n_heads: int, mlp_ratio: int):
+        super().__init__()
+        self.norm_q, self.norm_kv, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.attn = Attention(dim, n_heads)
+        self.mlp = MLP(dim, mlp_ratio * dim)
+
+    def forward(self, q: torch.Tensor, kv: torch.Tensor, kv_mask: torch.Tensor | None = None) -> torch.Tensor:
+        q = q + self.attn(self.norm_q(q), ctx=self.norm_kv(kv), mask=kv_mask)
+        return q + self.mlp(self.norm2(q))
+
+
+# =============================================================================================
+# Vision-language backbone (Eq. 1), a stand-in for π0.5's SigLIP + PaliGemma
+# =============================================================================================
+class Tokenizer:
+    """Hashed word tokenizer: lower-case words -> crc32 buckets in [1, vocab_size); 0 pads.
+
+    Needs no vocabulary file, so nothing is downloaded, and an unknown word simply lands in some
+    bucket instead of crashing. crc32 (not Python's salted `hash`) keeps ids equal across processes.
+    """
+
+    def __init__(self, vocab_size: int, max_tokens: int):
+        self.vocab_size, self.max_tokens = vocab_size, max_tokens
+
+    def __call__(self, texts: Sequence[str], device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
+        ids = torch.zeros(len(texts), self.max_tokens, dtype=torch.long)  # [B, L]
+        for i, text in enumerate(texts):
+            words = re.findall(r"[a-z0-9]+", str(text).lower())[: self.max_tokens]
+            for j, w in enumerate(words):
+                ids[i, j] = 1 + zlib.crc32(w.encode()) % (self.vocab_size - 1)
+        ids = ids.to(device)
+        return ids, ids != 0  # ids [B, L], mask [B, L]
+
+
+class VisionEncoder(nn.Module):
+    """A tiny ViT shared by the views: linear patch embedding, view + position embeddings, blocks."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.p = cfg.patch_size
+        n_patches = (cfg.image_size // cfg.patch_size) ** 2
+        self.patch = nn.Linear(3 * cfg.patch_size ** 2, cfg.width)
+        self.pos = nn.Parameter(0.02 * torch.randn(1, n_patches, cfg.width))
+        self.view = nn.Parameter(0.02 * torch.randn(cfg.n_cams, 1, cfg.width))
+        self.blocks = nn.ModuleList(Block(cfg.width, cfg.n_heads, cfg.mlp_ratio) for _ in range(cfg.vit_layers))
+        self.norm = nn.LayerNorm(cfg.width)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        B, V, C, Hi, Wi = images.shape
+        p = self.p
+        x = images.float().div(127.5).sub(1.0)  # uint8 -> [-1, 1]
+        x = x.view(B * V, C, Hi // p, p, Wi // p, p).permute(0, 2, 4, 1, 3, 5)  # [B·V, Hi/p, Wi/p, C, p, p]
+        x = self.patch(x.reshape(B * V, -1, C * p * p)) + self.pos  # [B·V, P, D]
+        for blk in self.blocks:
+            x = blk(x)
+        x = self.norm(x).view(B, V, -1, x.shape[-1]) + self.view  # [B, V, P, D]
+        return x.flatten(1, 2)  # [B, V·P, D]
+
+
+class VLBackbone(nn.Module):
+    """z_VL = Transformer([z_vis; z_lan+pro]) (Eq. 1): image tokens, instruction tokens, state tokens."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.tokenizer = Tokenizer(cfg.vocab_size, cfg.max_text_tokens)
+        self.vision = VisionEncoder(cfg)
+        self.text_emb = nn.Embedding(cfg.vocab_size, cfg.width)
+        self.text_pos = nn.Parameter(0.02 * torch.randn(1, cfg.max_text_tokens, cfg.width))
+        # π0.5: the normalized state is discretized into 256 bins and enters as tokens after the text.
+        self.state_emb = nn.Embedding(cfg.state_bins, cfg.width)
+        self.state_pos = nn.Parameter(0.02 * torch.randn(1, cfg.state_dim, cfg.width))
+        self.blocks = nn.ModuleList(Block(cfg.width, cfg.n_heads, cfg.mlp_ratio) for _ in range(cfg.vl_layers))
+        self.norm = nn.LayerNorm(cfg.width)
+
+    def discretize_state(self, state: torch.Tensor) -> torch.Tensor:
+        """Normalized state [B, S] in [-1, 1] -> bin ids [B, S] in [0, state_bins)."""
+        n = self.cfg.state_bins
+        return ((state.clamp(-1, 1) + 1) * 0.5 * n).long().clamp(0, n - 1)
+
+    def forward(self, images: torch.Tensor, instruction: Sequence[str], state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        B = images.shape[0]
+        z_vis = self.vision(images)  # [B, V·P, D]
+        ids, text_mask = self.tokenizer(instruction, images.device)  # [B, Lt], [B, Lt]
+        z_lan = self.text_emb(ids) + self.text_pos  # [B, Lt, D]
+        z_pro = self.state_emb(self.discretize_state(state)) + self.state_pos  # [B, S, D]
+        z = torch.cat([z_vis, z_lan, z_pro], dim=1)  # [B, L, D]
+        ones = torch.ones(B, z_vis.shape[1], dtype=torch.bool, device=z.device)
+        mask = torch.cat([ones, text_mask, torch.ones(B, z_pro.shape[1], dtype=torch.bool, device=z.device)], 1)  # [B, L]
+        for blk in self.blocks:
+            z = blk(z, mask)
+        return self.norm(z), mask  # z_VL [B, L, D], mask [B, L]
+
+
+# =============================================================================================
+# Tactile encoder (Sec. III-A)
+# =============================================================================================
+class TactileEncoder(nn.Module):
+    """z_Tac = MLP(flatten([T_{t-K+1..t}; T_{t-K+1..t} − T_{t-K+1}])): absolute history + change from the first frame."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.n_tokens, self.width = cfg.tactile_tokens, cfg.width
+        n_in = 2 * cfg.tactile_history * math.prod(TACTILE_SHAPE)
+        self.mlp = nn.Sequential(nn.Linear(n_in, cfg.tactile_hidden), nn.GELU(approximate="tanh"),
+                                 nn.Linear(cfg.tactile_hidden, cfg.tactile_tokens * cfg.width))
+        self.norm = nn.LayerNorm(cfg.width)
+
+    def forward(self, tactile: torch.Tensor) -> torch.Tensor:
+        B, K = tactile.shape[:2]
+        delta = tactile - tactile[:, :1]  # [B, K, F, 7, 4], change from the first frame of the window
+        x = torch.cat([tactile, delta], dim=1).flatten(1)  # [B, 2·K·F·7·4]
+        return self.norm(self.mlp(x).view(B, self.n_tokens, self.width))  # z_Tac [B, Lc, D]
+
+
+# =============================================================================================
+# Fusion: bidirectional cross-attention (Eqs. 3-4) and the baselines' fusions
+# =============================================================================================
+class BidirectionalFusion(nn.Module):
+    """Eq. (3): z_Tac,r = CrossAttn(Q=z_Tac, K=V=z_VL);  Eq. (4): z_VL,r = CrossAttn(Q=z_VL, K=V=z_Tac).
+
+    Both directions read the *unrefined* inputs, so they are computed in parallel, as the equations
+    are written. `bidirectional=False` keeps only Eq. (4) (the `cross` / `cross_forecast` ablations),
+    and z_Tac passes through unchanged.
+    """
+
+    def __init__(self, cfg: ModelConfig, bidirectional: bool):
+        super().__init__()
+        self.vl_from_tac = CrossBlock(cfg.width, cfg.n_heads, cfg.mlp_ratio)  # Eq. (4)
+        self.tac_from_vl = CrossBlock(cfg.width, cfg.n_heads, cfg.mlp_ratio) if bidirectional else None  # Eq. (3)
+
+    def forward(self, z_vl: torch.Tensor, vl_mask: torch.Tensor, z_tac: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        z_vl_r = self.vl_from_tac(z_vl, z_tac)  # [B, L, D]
+        z_tac_r = self.tac_from_vl(z_tac, z_vl, vl_mask) if self.tac_from_vl is not None else z_tac  # [B, Lc, D]
+        return z_vl_r, z_tac_r
+
+
+class FiLMFusion(nn.Module):
+    """TacFiLM-style baseline: z_VL ← z_VL ⊙ (1 + γ) + β with (γ, β) = Linear(mean(z_Tac))."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.film = nn.Linear(cfg.width, 2 * cfg.width)
+
+    def forward(self, z_vl: torch.Tensor, z_tac: torch.Tensor) -> torch.Tensor:
+        gamma, beta = self.film(z_tac.mean(1, keepdim=True)).chunk(2, dim=-1)  # 2 × [B, 1, D]
+        return z_vl * (1 + gamma) + beta  # [B, L, D]
+
+
+class ContactGate(nn.Module):
+    """TacVLA-style baseline: a scalar gate g ∈ (0, 1) from the current contact (per-pad mean, max
+    and their change over the window) scales the tactile tokens before they are appended."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(4 * TACTILE_SHAPE[0], 32), nn.GELU(approximate="tanh"), nn.Linear(32, 1))
+
+    def forward(self, tactile: torch.Tensor, z_tac: torch.Tensor) -> torch.Tensor:
+        now, first = tactile[:, -1].flatten(2), tactile[:, 0].flatten(2)  # [B, F, 28] each
+        feats = torch.cat([now.mean(-1), now.amax(-1), (now - first).mean(-1), (now - first).abs().amax(-1)], -1)  # [B, 4F]
+        g = torch.sigmoid(self.net(feats))  # [B, 1]
+        return g[:, :, None] * z_tac  # [B, Lc, D]
+
+
+# =============================================================================================
+# Tactile forecaster (Eqs. 5-7) and future tactile tokens
+# =============================================================================================
+class TactileForecaster(nn.Module):
+    """ΔT̂_{t+O} = F_pred(z_mem), z_mem = [z_Tac,r; z_VL,r] (Eqs. 5-6); T̂_{t+O} = T_t + ΔT̂_{t+O} (Eq. 7).
+
+    A transformer decoder: one learned query per offset; each block lets the queries attend to each
+    other, then to the memory, then applies an MLP; each query is read out linearly into a 2×7×4
+    change. (A decoder rather than an encoder over [queries; memory]: the memory's ~60 tokens are
+    then only projected to keys/values, which keeps training inside the CPU speed budget.)
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        n_off = len(cfg.forecast_offsets)
+        self.queries = nn.Parameter(0.02 * torch.randn(1, n_off, cfg.width))
+        self.self_blocks = nn.ModuleList(Block(cfg.width, cfg.n_heads, cfg.mlp_ratio) for _ in range(cfg.forecaster_layers))
+        self.cross_blocks = nn.ModuleList(CrossBlock(cfg.width, cfg.n_heads, cfg.mlp_ratio) for _ in range(cfg.forecaster_layers))
+        self.norm = nn.LayerNorm(cfg.width)
+        self.head = nn.Linear(cfg.width, math.prod(TACTILE_SHAPE))
+
+    def forward(self, z_tac_r: torch.Tensor, z_vl_r: torch.Tensor, vl_mask: torch.Tensor) -> torch.Tensor:
+        B, Lc = z_tac_r.shape[:2]
+        n_off = self.queries.shape[1]
+        z_mem = torch.cat([z_tac_r, z_vl_r], dim=1)  # Eq. (5): [B, Lc + L, D]
+        mem_mask = torch.cat([torch.ones(B, Lc, dtype=torch.bool, device=z_mem.device), vl_mask], 1)  # [B, Lc + L]
+        x = self.queries.expand(B, -1, -1)  # [B, O, D]
+        for sblk, cblk in zip(self.self_blocks, self.cross_blocks):
+            x = cblk(sblk(x), z_mem, mem_mask)  # [B, O, D]
+        delta = self.head(self.norm(x))  # Eq. (6): [B, O, F·7·4]
+        return delta.view(B, n_off, *TACTILE_SHAPE)  # ΔT̂ [B, O, F, 7, 4]
+
+
+class FutureTactileEncoder(nn.Module):
+    """z_future: one token per horizon from [T̂_{t+o}; T̂_{t+o} − T_t] plus a learned horizon embedding.
+
+    The paper leaves this encoder unspecified; absolute + change mirrors the tactile encoder's input.
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.mlp = MLP(2 * math.prod(TACTILE_SHAPE), cfg.tactile_hidden, cfg.width)
+        self.offset_emb = nn.Parameter(0.02 * torch.randn(1, len(cfg.forecast_offsets), cfg.width))
+        self.norm = nn.LayerNorm(cfg.width)
+
+    def forward(self, future: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
+        B, O = future.shape[:2]
+        x = torch.cat([future, future - current[:, None]], dim=2).view(B, O, -1)  # [B, O, 2·F·7·4]
+        return self.norm(self.mlp(x) + self.offset_emb)  # z_future [B, O, D]
+
+
+# =============================================================================================
+# Action expert: flow matching conditioned on the prefix, time through adaptive RMSNorm
+# =============================================================================================
+class AdaRMSNorm(nn.Module):
+    """RMSNorm whose scale and shift come from the flow time embedding, plus a gate for the residual (π0.5)."""
+
+    def __init__(self, dim: int, cond_dim: int):
+        super().__init__()
+        self.norm = nn.RMSNorm(dim, elementwise_affine=False)
+        self.mod = nn.Linear(cond_dim, 3 * dim)
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        scale, shift, gate = self.mod(cond)[:, None].chunk(3, dim=-1)  # 3 × [B, 1, E]
+        return self.norm(x) * (1 + scale) + shift, gate
+
+
+class ExpertBlock(nn.Module):
+    """Self-attention over the chunk, cross-attention to the prefix, MLP; each behind an AdaRMSNorm."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        E = cfg.expert_width
+        self.n1, self.n2, self.n3 = AdaRMSNorm(E, E), AdaRMSNorm(E, E), AdaRMSNorm(E, E)
+        self.self_attn = Attention(E, cfg.n_heads)
+        self.cross_attn = Attention(E, cfg.n_heads, ctx_dim=cfg.width)
+        self.mlp = MLP(E, cfg.mlp_ratio * E)
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor, prefix_kv: tuple[torch.Tensor, torch.Tensor],
+                prefix_mask: torch.Tensor) -> torch.Tensor:
+        h, g = self.n1(x, cond)
+        x = x + g * self.self_attn(h)
+        h, g = self.n2(x, cond)
+        x = x + g * self.cross_attn(h, mask=prefix_mask, kv=prefix_kv)
+        h, g = self.n3(x, cond)
+        return x + g * self.mlp(h)  # [B, H, E]
+
+
+class ActionExpert(nn.Module):
+    """v_θ(x_t, t | z_prefix): the velocity of the flow from noise (t=1) to the action chunk (t=0)."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        E = cfg.expert_width
+        self.action_in = nn.Linear(cfg.action_dim, E)
+        self.pos = nn.Parameter(0.02 * torch.randn(1, cfg.horizon, E))
+        self.time_mlp = nn.Sequential(nn.Linear(E, E), nn.SiLU(), nn.Linear(E, E))
+        self.blocks = nn.ModuleList(ExpertBlock(cfg) for _ in range(cfg.expert_layers))
+        self.norm = nn.RMSNorm(E)
+        self.action_out = nn.Linear(E, cfg.action_dim)
+
+    def prefix_kv(self, prefix: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Keys/values of the prefix for every block: computed once, reused at every integration step."""
+        return [blk.cross_attn.project_kv(prefix) for blk in self.blocks]
+
+    def time_embedding(self, t: torch.Tensor) -> torch.Tensor:
+        E = self.pos.shape[-1]
+        freqs = torch.exp(-math.log(10_000.0) * torch.arange(E // 2, device=t.device) / (E // 2))  # [E/2]
+        ang = t[:, None] * 1000.0 * freqs  # [B, E/2]
+        return self.time_mlp(torch.cat([ang.sin(), ang.cos()], dim=-1))  # [B, E]
+
+    def forward(self, x_t: torch.Tensor, t: torch.Tensor, kv: list, prefix_mask: torch.Tensor) -> torch.Tensor:
+        cond = self.time_embedding(t)  # [B, E]
+        x = self.action_in(x_t) + self.pos  # [B, H, E]
+        for blk, blk_kv in zip(self.blocks, kv):
+            x = blk(x, cond, blk_kv, prefix_mask)
+        return self.action_out(self.norm(x))  # [B, H, A]
+
+
+# =============================================================================================
+# The whole model
+# =============================================================================================
+class ForeTacVLA(nn.Module):
+    """The policy of Fig. 1 and every baseline of Tables I/II, chosen by `cfg.variant`.
+
+    `ForeTacVLA(cfg)` takes the whole `Config` or just its `ModelConfig`; only the model part is used.
+    Training: `loss(batch, progress) -> (loss, metrics)`. Rollouts: `sample_actions(obs)`, `forecast(obs)`.
+    """
+
+    def __init__(self, cfg: Config | ModelConfig):
+        super().__init__()
+        cfg = cfg.model if isinstance(cfg, Config) else cfg
+        self.cfg = cfg
+        self.backbone = VLBackbone(cfg)
+        v = cfg.variant
+        self.tactile_encoder = TactileEncoder(cfg) if cfg.uses_tactile else None
+        self.fusion = BidirectionalFusion(cfg, bidirectional=(v == "foretac")) if v in ("foretac", "cross", "cross_forecast") else None
+        self.film = FiLMFusion(cfg) if v == "film" else None
+        self.gate = ContactGate(cfg) if v == "gate" else None
+        self.forecaster = TactileForecaster(cfg) if cfg.uses_forecast else None
+        self.future_encoder = FutureTactileEncoder(cfg) if cfg.uses_forecast else None
+        self.expert = ActionExpert(cfg)
+        if cfg.lora_rank > 0:
+            # Sec. III-D: LoRA on the pretrained parts (backbone, action expert), base weights frozen;
+            # the new tactile modules train fully.
+            apply_lora(self.backbone, cfg.lora_rank, cfg.lora_alpha)
+            apply_lora(self.expert, cfg.lora_rank, cfg.lora_alpha)
+
+    # ---- the prefix (Eq. 2) -------------------------------------------------------------------
+    def _check_obs(self, obs: dict) -> None:
+        c = self.cfg
+        img, st = obs["images"], obs["state"]
+        want_img = (c.n_cams, 3, c.image_size, c.image_size)
+        if img.dtype != torch.uint8 or tuple(img.shape[1:]) != want_img:
+            raise ValueError(f"obs['images'] must be uint8 [B, {', '.join(map(str, want_img))}], got {img.dtype} {list(img.shape)}")
+        if tuple(st.shape[1:]) != (c.state_dim,):
+            raise ValueError(f"obs['state'] must be [B, {c.state_dim}], got {list(st.shape)}")
+        if len(obs["instruction"]) != img.shape[0]:
+            raise ValueError(f"obs['instruction'] must hold {img.shape[0]} strings, got {len(obs['instruction'])}")
+        if c.uses_tactile:
+            tac = obs["tactile"]
+            if tuple(tac.shape[1:]) != (c.tactile_history, *TACTILE_SHAPE):
+                raise ValueError(f"obs['tactile'] must be [B, {c.tactile_history}, 2, 7, 4], got {list(tac.shape)}")
+
+    def _prefix(self, obs: dict, future_gt: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """-> z_prefix [B, Lp, D], prefix mask [B, Lp], ΔT̂ [B, O, F, 7, 4] (None without a forecaster).
+
+        `future_gt` (the ground-truth future tactile states) replaces the forecast in z_future
+        during the first part of the curriculum; the forecast is computed either way for its loss.
+        """
+        self._check_obs(obs)
+        v = self.cfg.variant
+        z_vl, vl_mask = self.backbone(obs["images"], obs["instruction"], obs["state"].float())  # Eq. (1): [B, L, D]
+        if v == "vla":
+            return z_vl, vl_mask, None
+        tactile = obs["tactile"].float()  # [B, K, F, 7, 4]
+        z_tac = self.tactile_encoder(tactile)  # [B, Lc, D]
+        B, Lc = z_tac.shape[:2]
+        tac_mask = torch.ones(B, Lc, dtype=torch.bool, device=z_tac.device)
+        if v == "film":
+            return self.film(z_vl, z_tac), vl_mask, None
+        if v in ("gate", "concat"):
+            z_tac = self.gate(tactile, z_tac) if v == "gate" else z_tac
+            return torch.cat([z_vl, z_tac], 1), torch.cat([vl_mask, tac_mask], 1), None
+        z_vl_r, z_tac_r = self.fusion(z_vl, vl_mask, z_tac)  # Eqs. (3)-(4)
+        if v == "cross":
+            return z_vl_r, vl_mask, None
+        delta = self.forecaster(z_tac_r, z_vl_r, vl_mask)  # Eqs. (5)-(6): ΔT̂ [B, O, F, 7, 4]
+        current = tactile[:, -1]  # T_t [B, F, 7, 4]
+        future = future_gt.float() if future_gt is not None else current[:, None] + delta  # Eq. (7): T̂ [B, O, F, 7, 4]
+        z_future = self.future_encoder(future, current)  # [B, O, D]
+        O = z_future.shape[1]
+        prefix = torch.cat([z_vl_r, z_future], 1)  # Eq. (2): [B, L + O, D]
+        return prefix, torch.cat([vl_mask, torch.ones(B, O, dtype=torch.bool, device=prefix.device)], 1), delta
+
+    # ---- training door --------------------------------------------------------------------------
+    def loss(self, batch: dict, progress: float, generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+        """Flow-matching MSE on the action chunk (masked past the episode end) + weighted ΔT MSE.
+
+        `progress` ∈ [0, 1] is the fraction of training done; before `curriculum_switch` the future
+        tactile tokens come from the ground truth, after it from the forecaster (Sec. III-D).
+        """
+        c = self.cfg
+        actions = batch["actions"].float()  # [B, H, A]
+        mask = batch["actions_mask"].to(actions.device)  # [B, H]
+        B, H, A = actions.shape
+        use_gt = c.uses_forecast and progress < c.curriculum_switch
+        prefix, prefix_mask, delta = self._prefix(batch, batch["tactile_future"] if use_gt else None)
+        # π0 convention: t=1 noise, t=0 data; t = 0.999·Beta(1.5, 1) + 0.001, drawn by inverting the
+        # Beta(1.5, 1) CDF t^1.5 so that a local generator drives it.
+        u = torch.rand(B, device=actions.device, generator=generator)
+        t = 0.999 * u.pow(1.0 / 1.5) + 0.001  # [B]
+        noise = torch.randn(actions.shape, device=actions.device, generator=generator)  # ε [B, H, A]
+        x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions  # [B, H, A]
+        v = self.expert(x_t, t, self.expert.prefix_kv(prefix), prefix_mask)  # [B, H, A]
+        err = (v - (noise - actions)).pow(2).mean(-1)  # [B, H]
+        w = mask.float()
+        action_loss = (err * w).sum() / w.sum().clamp(min=1.0)
+        metrics = {"action_loss": float(action_loss.detach())}
+        loss = action_loss
+        if delta is not None:
+            target = batch["tactile_future"].float() - batch["tactile"][:, -1:].float()  # ΔT [B, O, F, 7, 4]
+            forecast_loss = (delta - target).pow(2).mean()
+            loss = loss + c.forecast_loss_weight * forecast_loss
+            metrics["forecast_loss"] = float(forecast_loss.detach())
+            metrics["forecast_mae"] = float((delta.detach() - target).abs().mean())
+        else:
+            metrics["forecast_loss"] = 0.0
+        metrics["loss"] = float(loss.detach())
+        metrics["gt_future"] = float(use_gt)
+        return loss, metrics
+
+    # ---- inference doors ------------------------------------------------------------------------
+    @torch.no_grad()
+    def sample_actions(self, obs: dict, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Integrate the flow from noise (t=1) to an action chunk (t=0) with `flow_steps` Euler steps.
+
+        The prefix and its keys/values are computed once and reused at every step. -> [B, H, A]
+        (normalized actions). `generator` must live on the model's device.
+        """
+        c = self.cfg
+        prefix, prefix_mask, _ = self._prefix(obs)
+        kv = self.expert.prefix_kv(prefix)
+        B = prefix.shape[0]
+        x = torch.randn((B, c.horizon, c.action_dim), device=prefix.device, generator=generator)  # x_1 = ε
+        dt = 1.0 / c.flow_steps
+        for i in range(c.flow_steps):
+            t = torch.full((B,), 1.0 - i * dt, device=prefix.device)
+            x = x - dt * self.expert(x, t, kv, prefix_mask)  # x_{t-dt} = x_t - dt·v
+        return x  # [B, H, A]
+
+    @torch.no_grad()
+    def forecast(self, obs: dict) -> torch.Tensor:
+        """Predicted future tactile states T̂_{t+O} = T_t + ΔT̂ (Eq. 7) -> [B, O, F, 7, 4]."""
+        if not self.cfg.uses_forecast:
+            raise ValueError(f"variant '{self.cfg.variant}' has no tactile forecaster; only foretac and cross_forecast forecast.")
+        _, _, delta = self._prefix(obs)
+        return obs["tactile"][:, -1:].float() + delta
+
+    # ---- parameters -----------------------------------------------------------------------------
+    def load_init(self, state: dict[str, torch.Tensor]) -> tuple[list[str], list[str]]:
+        """Initialize from another model's weights (e.g. a trained `vla` before adding touch).
+
+        Copies every tensor whose name and shape match; LoRA adapters and modules the source lacks
+        keep their fresh initialization. -> (loaded names, names left at initialization).
+        A shape mismatch on a shared name means an incompatible config and is a UserError.
+        """
+        own = self.state_dict()
+        bad = [k for k in state if k in own and own[k].shape != state[k].shape]
+        if bad:
+            raise UserError(f"the init checkpoint does not fit this model (e.g. '{bad[0]}' has shape "
+                            f"{list(state[bad[0]].shape)}, expected {list(own[bad[0]].shape)}); use the same backbone sizes.")
+        loaded = [k for k in own if k in state]
+        with torch.no_grad():
+            for k in loaded:
+                own[k].copy_(state[k])
+        return loaded, [k for k in own if k not in state]
+
+    def num_params(self, trainable_only: bool = False) -> int:
+        return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
+
+
+# =============================================================================================
+# Checkpoints: weights, full config, normalization statistics and the step, loadable weights_only
+# =============================================================================================
+def save_checkpoint(path: str | Path, model: ForeTacVLA, cfg: Config, normalizer: dict, step: int,
+                    optimizer: dict | None = None, extra: dict | None = None) -> None:
+    """Write a self-contained checkpoint atomically (temporary file + rename)."""
+    model = getattr(model, "module", model)  # unwrap DistributedDataParallel
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "config": to_dict(cfg),
+        "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "normalizer": normalizer,
+        "step": int(step),
+        "optimizer": optimizer,
+        "extra": extra or {},
+    }
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """Load a checkpoint dict with `weights_only=True`; a missing or unreadable file is a UserError."""
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"checkpoint '{p}' does not exist; pass the path of a .pt file written by `cli.py train`.")
+    try:
+        ck = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated zip, not a torch file, foreign pickle
+        raise UserError(f"checkpoint '{p}' cannot be read ({type(e).__name__}); it is corrupted or not a foretac checkpoint.") from None
+    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT or "model" not in ck:
+        raise UserError(f"checkpoint '{p}' is not a foretac checkpoint of format {CHECKPOINT_FORMAT}.")
+    return ck
+
+
+def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[ForeTacVLA, Config, dict]:
+    """-> (model in eval mode on `device`, its Config, the raw checkpoint dict). Checks that weights fit the config."""
+    ck = read_checkpoint(path)
+    cfg = from_dict(Config, ck["config"])
+    model = ForeTacVLA(cfg)
+    own = model.state_dict()
+    missing = sorted(set(own) - set(ck["model"]))
+    unexpected = sorted(set(ck["model"]) - set(own))
+    if missing or unexpected:
+        what = f"missing {missing[:3]}" if missing else f"unexpected {unexpected[:3]}"
+        raise UserError(f"checkpoint '{path}' does not fit its own config ({what}); it was written by another version.")
+    model.load_state_dict(ck["model"])
+    return model.to(device).eval(), cfg, ck
+
+
+def config_diff(a: Config, b: Config, sections: Sequence[str] = ("model",)) -> list[str]:
+    """Keys of the given sections whose values differ between two configs, as 'section.key'."""
+    out = []
+    for s in sections:
+        da, db = to_dict(getattr(a, s)), to_dict(getattr(b, s))
+        out += [f"{s}.{k}" for k in da if da[k] != db.get(k)]
+    return out

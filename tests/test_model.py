@@ -1,0 +1,385 @@
+"""Tests of the model in foretac.py, on CPU with the tiny smoke config.
+
+Run: python -m pytest -q tests/test_model.py
+"""
+from __future__ import annotations
+
+import copy
+import math
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import foretac  # noqa: E402
+from common import UserError  # noqa: E402
+
+SMOKE = Path(__file__).resolve().parents[1] / "configs" / "smoke.yaml"
+TACTILE_VARIANTS = [v for v in foretac.VARIANTS if v != "vla"]
+FORECAST_VARIANTS = ["foretac", "cross_forecast"]
+
+
+def make_cfg(variant: str = "foretac", *overrides: str) -> foretac.Config:
+    return foretac.load_config(SMOKE, [f"model.variant={variant}", *overrides])
+
+
+def make_model(variant: str = "foretac", *overrides: str, seed: int = 0) -> foretac.ForeTacVLA:
+    torch.manual_seed(seed)
+    return foretac.ForeTacVLA(make_cfg(variant, *overrides))
+
+
+def make_batch(cfg: foretac.ModelConfig, B: int = 3, seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    s = cfg.image_size
+    return {
+        "images": torch.randint(0, 256, (B, cfg.n_cams, 3, s, s), dtype=torch.uint8, generator=g),
+        "instruction": ["insert the peg into the hole", "wipe the board", "unscrew the cap"][:B] + ["lift the chip"] * max(0, B - 3),
+        "state": torch.rand(B, cfg.state_dim, generator=g) * 2 - 1,
+        "tactile": torch.rand(B, cfg.tactile_history, 2, 7, 4, generator=g),
+        "actions": torch.randn(B, cfg.horizon, cfg.action_dim, generator=g),
+        "actions_mask": torch.ones(B, cfg.horizon, dtype=torch.bool),
+        "tactile_future": torch.rand(B, len(cfg.forecast_offsets), 2, 7, 4, generator=g),
+    }
+
+
+def sample(model: foretac.ForeTacVLA, obs: dict, seed: int = 0) -> torch.Tensor:
+    return model.eval().sample_actions(obs, generator=torch.Generator().manual_seed(seed))
+
+
+def loss_with(model, batch, progress, seed=0):
+    return model.loss(batch, progress, generator=torch.Generator().manual_seed(seed))
+
+
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("variant", foretac.VARIANTS)
+def test_every_variant_trains_one_step_and_samples(variant):
+    model = make_model(variant)
+    cfg = model.cfg
+    batch = make_batch(cfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    before = copy.deepcopy(model.state_dict())
+    loss, metrics = loss_with(model, batch, 0.5)
+    assert torch.isfinite(loss) and loss.item() > 0
+    assert {"action_loss", "forecast_loss"} <= set(metrics) and all(isinstance(v, float) for v in metrics.values())
+    assert (metrics["forecast_loss"] > 0) == (variant in FORECAST_VARIANTS)
+    loss.backward()
+    opt.step()
+    changed = [k for k, v in model.state_dict().items() if not torch.equal(v, before[k])]
+    assert len(changed) > 0.9 * len(before), "most parameters should receive gradient"
+    actions = sample(model, batch)
+    assert actions.shape == (3, cfg.horizon, cfg.action_dim) and torch.isfinite(actions).all()
+
+
+@pytest.mark.parametrize("variant", foretac.VARIANTS)
+def test_tactile_input_reaches_actions_only_for_tactile_variants(variant):
+    model = make_model(variant)
+    batch = make_batch(model.cfg)
+    a0 = sample(model, batch)
+    other = dict(batch, tactile=torch.rand_like(batch["tactile"]))
+    a1 = sample(model, other)
+    if variant == "vla":
+        assert torch.equal(a0, a1)
+    else:
+        assert (a0 - a1).abs().max() > 1e-4
+
+
+@pytest.mark.parametrize("variant", foretac.VARIANTS)
+@pytest.mark.parametrize("key", ["images", "instruction", "state"])
+def test_images_instruction_state_reach_actions(variant, key):
+    model = make_model(variant)
+    batch = make_batch(model.cfg)
+    a0 = sample(model, batch)
+    if key == "images":
+        changed = dict(batch, images=255 - batch["images"])
+    elif key == "instruction":
+        changed = dict(batch, instruction=["grasp the red eraser firmly"] * 3)
+    else:
+        changed = dict(batch, state=-batch["state"])
+    assert (a0 - sample(model, changed)).abs().max() > 1e-4
+
+
+@pytest.mark.parametrize("variant", FORECAST_VARIANTS)
+def test_future_tokens_reach_action_expert(variant):
+    """Shift the forecaster's output with a hook: the sampled actions must change."""
+    model = make_model(variant)
+    batch = make_batch(model.cfg)
+    a0 = sample(model, batch)
+    handle = model.forecaster.register_forward_hook(lambda mod, inp, out: out + 0.5)
+    try:
+        a1 = sample(model, batch)
+    finally:
+        handle.remove()
+    assert (a0 - a1).abs().max() > 1e-4
+    assert torch.equal(a0, sample(model, batch))
+
+
+@pytest.mark.parametrize("variant", FORECAST_VARIANTS)
+def test_curriculum_ground_truth_then_prediction(variant):
+    model = make_model(variant).train()
+    batch = make_batch(model.cfg)
+    other = dict(batch, tactile_future=torch.rand_like(batch["tactile_future"]))
+    switch = model.cfg.curriculum_switch
+    # Before the switch the ground-truth future feeds the future tokens: action loss depends on it.
+    _, m0 = loss_with(model, batch, switch - 0.01)
+    _, m1 = loss_with(model, other, switch - 0.01)
+    assert m0["gt_future"] == 1.0 and abs(m0["action_loss"] - m1["action_loss"]) > 1e-6
+    # After it the forecast feeds them: action loss no longer sees the ground truth, forecast loss does.
+    _, m2 = loss_with(model, batch, switch + 0.01)
+    _, m3 = loss_with(model, other, switch + 0.01)
+    assert m2["gt_future"] == 0.0 and m2["action_loss"] == m3["action_loss"]
+    assert abs(m2["forecast_loss"] - m3["forecast_loss"]) > 1e-6
+
+
+def test_forecast_shape_and_errors():
+    model = make_model("foretac").eval()
+    batch = make_batch(model.cfg)
+    pred = model.forecast(batch)
+    assert pred.shape == (3, 4, 2, 7, 4)
+    # Eq. (7): T̂ = T_t + ΔT̂, with ΔT̂ the forecaster's output.
+    _, _, delta = model._prefix(batch)
+    assert torch.allclose(pred, batch["tactile"][:, -1:] + delta)
+    with pytest.raises(ValueError, match="no tactile forecaster"):
+        make_model("cross").forecast(batch)
+
+
+def test_action_mask_excludes_steps_past_episode_end():
+    """action_loss is the mean squared velocity error over the valid steps only (hand-computed here)."""
+    model = make_model("vla").train()
+    c = model.cfg
+    batch = make_batch(c)
+    batch["actions_mask"][0, 4:] = False
+    batch["actions_mask"][1, 1:] = False
+    seen = {}
+    model.expert.register_forward_hook(lambda m, inp, out: seen.update(x_t=inp[0], t=inp[1], v=out))
+    _, metrics = loss_with(model, batch, 0.5, seed=4)
+    g = torch.Generator().manual_seed(4)
+    u = torch.rand(3, generator=g)
+    noise = torch.randn(batch["actions"].shape, generator=g)
+    t = 0.999 * u.pow(1 / 1.5) + 0.001
+    assert torch.allclose(seen["t"], t)
+    assert torch.allclose(seen["x_t"], t[:, None, None] * noise + (1 - t[:, None, None]) * batch["actions"])
+    err = (seen["v"] - (noise - batch["actions"])).pow(2).mean(-1)  # [B, H]
+    m = batch["actions_mask"]
+    assert metrics["action_loss"] == pytest.approx(err[m].mean().item(), rel=1e-5)
+    assert metrics["action_loss"] != pytest.approx(err.mean().item(), rel=1e-3)
+
+
+# ---------------------------------------------------------------------------------------------
+def test_attention_matches_naive_reference():
+    torch.manual_seed(0)
+    attn = foretac.Attention(16, 4, ctx_dim=8)
+    x, ctx = torch.randn(2, 5, 16), torch.randn(2, 7, 8)
+    mask = torch.tensor([[1, 1, 1, 1, 1, 0, 0], [1, 1, 1, 1, 1, 1, 1]], dtype=torch.bool)
+    q = attn.q(x).view(2, 5, 4, 4).transpose(1, 2)
+    k, v = attn.kv(ctx).view(2, 7, 2, 4, 4).permute(2, 0, 3, 1, 4)
+    scores = q @ k.transpose(-1, -2) / math.sqrt(4)
+    scores = scores.masked_fill(~mask[:, None, None, :], float("-inf"))
+    ref = attn.out((scores.softmax(-1) @ v).transpose(1, 2).reshape(2, 5, 16))
+    assert torch.allclose(attn(x, ctx=ctx, mask=mask), ref, atol=1e-5)
+
+
+def test_cached_prefix_sampler_matches_naive_euler():
+    """sample_actions reuses the prefix keys/values; a loop that recomputes everything must agree."""
+    model = make_model("foretac").eval()
+    c = model.cfg
+    batch = make_batch(c)
+    fast = sample(model, batch, seed=3)
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn((3, c.horizon, c.action_dim), generator=g)
+    with torch.no_grad():
+        for i in range(c.flow_steps):
+            prefix, pmask, _ = model._prefix(batch)
+            t = torch.full((3,), 1.0 - i / c.flow_steps)
+            x = x - (1.0 / c.flow_steps) * model.expert(x, t, model.expert.prefix_kv(prefix), pmask)
+    assert torch.allclose(fast, x, atol=1e-5)
+
+
+def test_tactile_encoder_uses_change_from_first_frame():
+    """A constant offset over the window changes the absolute half only; the MLP input shows both halves."""
+    cfg = make_cfg("foretac").model
+    enc = foretac.TactileEncoder(cfg)
+    seen = {}
+    enc.mlp[0].register_forward_hook(lambda m, inp, out: seen.update(x=inp[0]))
+    tac = torch.rand(1, cfg.tactile_history, 2, 7, 4)
+    enc(tac)
+    x = seen["x"].view(2, cfg.tactile_history, 2, 7, 4)
+    assert torch.equal(x[0], tac[0])
+    assert torch.allclose(x[1], tac[0] - tac[0, :1])
+
+
+def test_bidirectional_fusion_reads_unrefined_inputs():
+    """Eq. (3) and (4) both read the unrefined tokens: z_Tac,r depends on z_VL and z_VL,r on z_Tac."""
+    cfg = make_cfg("foretac").model
+    torch.manual_seed(0)
+    fusion = foretac.BidirectionalFusion(cfg, bidirectional=True)
+    z_vl, z_tac = torch.randn(2, 6, cfg.width), torch.randn(2, 3, cfg.width)
+    mask = torch.ones(2, 6, dtype=torch.bool)
+    vl_r, tac_r = fusion(z_vl, mask, z_tac)
+    vl_r2, tac_r2 = fusion(torch.randn_like(z_vl), mask, z_tac)
+    assert not torch.allclose(tac_r, tac_r2)
+    vl_r3, _ = fusion(z_vl, mask, torch.randn_like(z_tac))
+    assert not torch.allclose(vl_r, vl_r3)
+    assert torch.allclose(vl_r, fusion.vl_from_tac(z_vl, z_tac))
+    single = foretac.BidirectionalFusion(cfg, bidirectional=False)
+    assert torch.equal(single(z_vl, mask, z_tac)[1], z_tac)
+
+
+def test_tokenizer_handles_unknown_words_and_is_stable():
+    tok = foretac.Tokenizer(vocab_size=64, max_tokens=6)
+    ids, mask = tok(["Insert the PEG!", "zxqv-unknownword ünïcode 42 a b c d e f g"])
+    assert ids.shape == (2, 6) and mask.tolist()[0] == [True] * 3 + [False] * 3 and mask[1].all()
+    assert ((ids >= 0) & (ids < 64)).all()
+    assert torch.equal(tok(["insert the peg"])[0][0, :3], ids[0, :3])
+
+
+def test_state_discretized_into_256_bins():
+    cfg = make_cfg().model
+    bb = foretac.VLBackbone(cfg)
+    bins = bb.discretize_state(torch.tensor([[-1.0, -0.999, 0.0, 0.999, 1.0, 5.0, -5.0]]))
+    assert bins.tolist() == [[0, 0, 128, 255, 255, 255, 0]]
+
+
+# ---------------------------------------------------------------------------------------------
+def test_overfit_one_batch():
+    model = make_model("foretac").train()
+    batch = make_batch(model.cfg, B=4)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    first = None
+    g = torch.Generator().manual_seed(0)
+    for step in range(250):
+        loss, _ = model.loss(batch, 0.9, generator=g)
+        first = first if first is not None else loss.item()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    losses = [model.loss(batch, 0.9, generator=g)[0].item() for _ in range(20)]
+    assert sum(losses) / len(losses) < first / 5, (first, losses)
+
+
+def test_sampler_reproduces_toy_target():
+    """Trained on two observations with distinct fixed chunks, sampling must return each chunk."""
+    model = make_model("vla").train()
+    c = model.cfg
+    batch = make_batch(c, B=2)
+    tt = torch.linspace(0, 1, c.horizon)[:, None]
+    target = torch.stack([torch.sin(3 * tt + torch.arange(c.action_dim)) * 0.8,
+                          -0.5 + 0.0 * tt.expand(-1, c.action_dim)])  # [2, H, A]
+    batch["actions"] = target
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(0)
+    big = {k: (v.repeat(16, *[1] * (v.dim() - 1)) if torch.is_tensor(v) else v * 16) for k, v in batch.items()}
+    for _ in range(400):
+        loss, _ = model.loss(big, 0.9, generator=g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    out = sample(model, batch, seed=5)
+    baseline = (target - target.mean((0, 1))).pow(2).mean().item()
+    assert (out - target).pow(2).mean().item() < 0.05 * baseline
+
+
+def test_same_seed_same_result():
+    m1, m2 = make_model("foretac", seed=7), make_model("foretac", seed=7)
+    batch = make_batch(m1.cfg)
+    l1, _ = loss_with(m1, batch, 0.3, seed=1)
+    l2, _ = loss_with(m2, batch, 0.3, seed=1)
+    assert l1.item() == l2.item()
+    assert torch.equal(sample(m1, batch, seed=2), sample(m2, batch, seed=2))
+    assert not torch.equal(sample(m1, batch, seed=2), sample(m1, batch, seed=3))
+
+
+def test_lora_freezes_base_and_starts_equal():
+    base = make_model("vla")
+    lora = make_model("foretac", "model.lora_rank=4", seed=1)
+    loaded, fresh = lora.load_init(base.state_dict())
+    assert loaded and all("lora_" in k or not k.startswith(("backbone.", "expert.")) for k in fresh)
+    for name, p in lora.named_parameters():
+        pretrained = name.startswith(("backbone.", "expert."))
+        assert p.requires_grad == ("lora_" in name or not pretrained), name
+    # right after wrapping (B = 0), the adapted backbone + expert equal the base model's
+    batch = make_batch(base.cfg)
+    vla_lora = make_model("vla", "model.lora_rank=4", seed=2)
+    vla_lora.load_init(base.state_dict())
+    assert torch.allclose(sample(base, batch), sample(vla_lora, batch), atol=1e-6)
+    # and training moves only adapters (+ new modules)
+    opt = torch.optim.AdamW([p for p in lora.parameters() if p.requires_grad], lr=1e-2)
+    before = {k: v.clone() for k, v in lora.state_dict().items()}
+    loss, _ = loss_with(lora.train(), batch, 0.5)
+    loss.backward()
+    opt.step()
+    for k, v in lora.state_dict().items():
+        if k.startswith(("backbone.", "expert.")) and "lora_" not in k:
+            assert torch.equal(v, before[k]), k
+    assert any(not torch.equal(v, before[k]) for k, v in lora.state_dict().items() if "lora_B" in k)
+
+
+def test_load_init_rejects_incompatible_backbone():
+    small = make_model("vla")
+    wide = make_model("vla", "model.width=64", "model.expert_width=64")
+    with pytest.raises(UserError, match="does not fit"):
+        wide.load_init(small.state_dict())
+
+
+# ---------------------------------------------------------------------------------------------
+def test_checkpoint_round_trip(tmp_path):
+    cfg = make_cfg("gate")
+    torch.manual_seed(0)
+    model = foretac.ForeTacVLA(cfg)
+    norm = {"state_q01": torch.zeros(7), "state_q99": torch.ones(7)}
+    path = tmp_path / "ck.pt"
+    foretac.save_checkpoint(path, model, cfg, norm, step=12)
+    loaded, cfg2, ck = foretac.load_checkpoint(path)
+    assert cfg2 == cfg and ck["step"] == 12 and torch.equal(ck["normalizer"]["state_q99"], torch.ones(7))
+    batch = make_batch(cfg.model)
+    assert torch.equal(sample(model, batch), sample(loaded, batch))
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_checkpoint_errors(tmp_path):
+    with pytest.raises(UserError, match="does not exist"):
+        foretac.read_checkpoint(tmp_path / "nope.pt")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(UserError, match="corrupted"):
+        foretac.read_checkpoint(bad)
+    # weights of one variant under another variant's config
+    cfg = make_cfg("foretac")
+    foretac.save_checkpoint(tmp_path / "a.pt", make_model("vla"), cfg, {}, step=0)
+    with pytest.raises(UserError, match="does not fit"):
+        foretac.load_checkpoint(tmp_path / "a.pt")
+
+
+def test_config_errors_name_the_key(tmp_path):
+    with pytest.raises(UserError, match="model.widht"):
+        foretac.load_config(SMOKE, ["model.widht=3"])
+    with pytest.raises(UserError, match="model.width"):
+        foretac.load_config(SMOKE, ["model.width=wide"])
+    with pytest.raises(UserError, match="variant"):
+        foretac.load_config(SMOKE, ["model.variant=magic"])
+    with pytest.raises(UserError, match="patch_size"):
+        foretac.load_config(SMOKE, ["model.patch_size=5"])
+    p = tmp_path / "c.yaml"
+    p.write_text("trian:\n  steps: 3\n")
+    with pytest.raises(UserError, match="trian"):
+        foretac.load_config(p)
+    with pytest.raises(UserError, match="does not exist"):
+        foretac.load_config(tmp_path / "missing.yaml")
+    cfg = foretac.load_config(SMOKE, ["train.steps=7", "model.forecast_offsets=[1, 2]"])
+    assert cfg.train.steps == 7 and cfg.model.forecast_offsets == (1, 2)
+
+
+def test_default_config_file_matches_dataclass_defaults():
+    """configs/default.yaml documents the defaults; it must not drift from the dataclasses."""
+    assert foretac.load_config(SMOKE.parent / "default.yaml") == foretac.Config()
+
+
+def test_bad_observation_shapes_raise():
+    model = make_model("foretac").eval()
+    batch = make_batch(model.cfg)
+    with pytest.raises(ValueError, match="tactile"):
+        model.sample_actions(dict(batch, tactile=batch["tactile"][:, :3]))
+    with pytest.raises(ValueError, match="images"):
+        model.sample_actions(dict(batch, images=batch["images"].float()))
