@@ -1,0 +1,961 @@
+"""Demonstrations on disk, the dataset `train` reads, and the normalization statistics.
+
+Axis letters used in the shape comments:
+    T  time steps of one episode          N  rows of a dataset (all steps of all its episodes)
+    B  batch                              V  cameras (2: external, wrist)
+    C  colour channels (3)                H, W  image height, width
+    S  state dims (7)                     A  action dims (7: 6 joint targets + gripper)
+    P  tactile pads (2), each 7x4 taxels  K  tactile history frames (10)
+    F  forecast offsets (4: t+5..t+20)    L  action chunk length (the horizon, 20)
+
+Design choices:
+- One compressed `.npz` per episode, written to a temporary name and renamed, so an interrupted
+  `collect` leaves only whole files. `meta.json` beside them records how they were made; `train`
+  checks it. A file that fails to load is named in a one-sentence `UserError`.
+- `collect` runs the scripted `oracle` expert of `sim.py`. Attempt j of a task uses the seed
+  `attempt_seed(seed, task, j)`; attempts are handed out in order of j and never more than the
+  episodes still missing, so the kept episodes are the first successful attempts whatever the
+  number of workers. Failed attempts go to `attempts.jsonl` and are not retried on resume.
+- Training reads a cache made once per set of episode files: images decompressed into one flat
+  uint8 file read with `os.preadv` (no memory map, so the pages stay in the page cache and not in
+  the resident set of the trainer), the small arrays held in memory already normalized. A batch is
+  one vectorized index per array (`EpisodeDataset.get_batch`).
+- Normalization follows pi0.5: quantiles q01/q99 per dimension map to [-1, 1]; see `Normalizer`.
+- torch is imported only by the functions that build tensors, so `collect` workers stay small.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import queue
+import shutil
+import tempfile
+import time
+import traceback
+import zipfile
+import zlib
+from collections import deque
+from pathlib import Path
+from typing import Any, Callable, Iterator, Sequence
+
+import numpy as np
+
+from common import UserError, atomic_path, atomic_write_text, to_dict
+
+FORMAT_VERSION = 1  # of the episode files and meta.json
+FPS = 60  # control rate of the sim and of the paper's demonstrations
+META_NAME = "meta.json"
+ATTEMPTS_NAME = "attempts.jsonl"  # one line per finished collect attempt, appended as it goes
+CACHE_NAME = ".cache"  # folder beside the episodes holding the decompressed training cache
+# Fixed task order for the seeds: attempt seeds must not move if sim.TASKS ever grows or is reordered.
+SEED_TASKS = ("peg", "chip", "cap", "wipe")
+ATTEMPTS_PER_TASK = 100_000  # seed block of one task; also the upper bound on attempts per task
+ARRAY_KEYS = ("images", "state", "actions", "tactile")
+SCALAR_KEYS = ("task", "instruction", "seed", "success", "env", "interrupted", "format_version")
+
+
+# ---------------------------------------------------------------------------------------------
+# episode files
+# ---------------------------------------------------------------------------------------------
+def episode_name(task: str, seed: int) -> str:
+    """File name of the episode of `task` recorded from sim seed `seed`."""
+    return f"{task}_{seed:06d}.npz"
+
+
+def _corrupt(path: Path, why: str) -> str:
+    return f"episode file '{path}' is corrupted or truncated ({why}); delete it and rerun collect to regenerate it."
+
+
+def episode_problem(ep: dict, keys: Sequence[str] = ARRAY_KEYS) -> str | None:
+    """Describe the first thing wrong with an episode dict (arrays in `keys` + all scalars), or None."""
+    missing = [k for k in (*keys, *SCALAR_KEYS) if k not in ep]
+    if missing:
+        return f"missing {', '.join(missing)}"
+    want_ndim = {"images": 5, "state": 2, "actions": 2, "tactile": 4}  # [T,V,C,H,W] [T,S] [T,A] [T,P,7,4]
+    lengths = set()
+    for k in keys:
+        a = ep[k]
+        if not isinstance(a, np.ndarray) or a.ndim != want_ndim[k]:
+            return f"'{k}' should be a {want_ndim[k]}-d array, got shape {getattr(a, 'shape', None)}"
+        if a.dtype != (np.uint8 if k == "images" else np.float32):
+            return f"'{k}' has dtype {a.dtype}"
+        if k != "images" and not np.isfinite(a).all():
+            return f"'{k}' holds NaN or inf"
+        lengths.add(a.shape[0])
+    if "images" in keys and ep["images"].shape[2] != 3:
+        return f"'images' should be [T, cameras, 3, H, W], got {ep['images'].shape}"
+    if len(lengths) > 1 or 0 in lengths:
+        return f"arrays have lengths {sorted(lengths)}; they must share one length >= 1"
+    for k, kind in (("task", str), ("instruction", str), ("env", str), ("seed", int), ("format_version", int),
+                    ("success", bool), ("interrupted", bool)):
+        if not isinstance(ep[k], kind) or (kind is int and isinstance(ep[k], bool)):
+            return f"'{k}' should be a {kind.__name__}, got {ep[k]!r}"
+    if ep["env"] not in ("sim", "real"):
+        return f"'env' is {ep['env']!r}, not 'sim' or 'real'"
+    if ep["format_version"] > FORMAT_VERSION:
+        return f"format version {ep['format_version']} is newer than this code's {FORMAT_VERSION}; update the code"
+    return None
+
+
+def save_episode(path: str | os.PathLike, episode: dict) -> Path:
+    """Write one episode atomically as a compressed .npz (the name must end in .npz)."""
+    path = Path(path)
+    if path.suffix != ".npz":
+        raise ValueError(f"episode path {path} must end in .npz")
+    ep = dict(episode)
+    ep.setdefault("format_version", FORMAT_VERSION)
+    for k in ("state", "actions", "tactile"):
+        ep[k] = np.ascontiguousarray(ep[k], dtype=np.float32)
+    problem = episode_problem(ep)
+    if problem:
+        raise ValueError(f"episode for {path} is malformed: {problem}")
+    arrays = {k: ep[k] for k in ARRAY_KEYS}
+    arrays.update({k: np.asarray(ep[k]) for k in SCALAR_KEYS})  # 0-d arrays: str -> <U, int -> int64
+    with atomic_path(path) as tmp:
+        # A file object, not a name: np.savez would append ".npz" to the temporary name.
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+    return path
+
+
+def load_episode(path: str | os.PathLike, keys: Sequence[str] = ARRAY_KEYS) -> dict:
+    """Read and check one episode file: the arrays named in `keys` (all by default) and every scalar."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"episode file '{path}' does not exist; rerun collect to regenerate it.")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in (*keys, *SCALAR_KEYS) if f"{k}" not in z.files]
+            if missing:
+                raise UserError(_corrupt(path, f"missing {', '.join(missing)}"))
+            ep = {k: z[k] for k in keys}
+            ep.update({k: z[k].item() for k in SCALAR_KEYS})
+    except UserError:
+        raise
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
+        raise UserError(_corrupt(path, f"{type(e).__name__}: {e}")) from None
+    problem = episode_problem(ep, keys)
+    if problem:
+        raise UserError(_corrupt(path, problem))
+    return ep
+
+
+# ---------------------------------------------------------------------------------------------
+# metadata
+# ---------------------------------------------------------------------------------------------
+def write_metadata(folder: str | os.PathLike, meta: dict) -> None:
+    """Write meta.json atomically (the in-memory key 'folder' is not stored)."""
+    meta = {k: v for k, v in meta.items() if k != "folder"}
+    atomic_write_text(Path(folder) / META_NAME, json.dumps(meta, indent=1) + "\n")
+
+
+def read_metadata(folder: str | os.PathLike, require_finished: bool = True) -> dict:
+    """Read and check meta.json of a data folder; adds 'folder'. Every problem is a UserError saying what to do."""
+    folder = Path(folder)
+    hint = f"run `python cli.py collect --out {folder}` first"
+    if not folder.is_dir():
+        raise UserError(f"data folder '{folder}' does not exist; {hint}.")
+    path = folder / META_NAME
+    if not path.is_file():
+        if any(folder.glob("*.npz")):
+            raise UserError(f"data folder '{folder}' has episode files but no {META_NAME}; "
+                            f"rerun the collect command that made it to finish it.")
+        raise UserError(f"data folder '{folder}' holds no demonstrations; {hint}.")
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise UserError(f"'{path}' is corrupted ({e}); delete it and rerun the collect command to rewrite it.") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("episodes"), list):
+        raise UserError(f"'{path}' is not a foretac metadata file; point --data at a folder made by collect.")
+    if meta.get("format_version", 0) > FORMAT_VERSION:
+        raise UserError(f"'{path}' has format version {meta['format_version']}, newer than this code's "
+                        f"{FORMAT_VERSION}; update the code.")
+    if require_finished and not meta.get("finished", False):
+        raise UserError(f"collection into '{folder}' did not finish; rerun the same collect command to finish it.")
+    if not meta["episodes"]:
+        raise UserError(f"data folder '{folder}' holds no demonstrations; {hint}.")
+    for e in meta["episodes"]:
+        if not (folder / e["file"]).is_file():
+            raise UserError(f"episode file '{folder / e['file']}' listed in {META_NAME} is missing; "
+                            f"rerun the collect command to regenerate it.")
+    meta["folder"] = str(folder)
+    return meta
+
+
+def check_metadata(meta: dict, **expected: Any) -> None:
+    """Raise a UserError if a metadata field differs from what the config expects, e.g. image_size=64."""
+    for key, want in expected.items():
+        if want is None:
+            continue
+        have = meta.get(key)
+        if isinstance(have, list):
+            have = tuple(have)
+        if isinstance(want, list):
+            want = tuple(want)
+        if have != want:
+            raise UserError(f"dataset '{meta.get('folder', '?')}' has {key}={have!r} but the config asks for "
+                            f"{want!r}; collect a matching dataset or change the config.")
+
+
+def index_folder(folder: str | os.PathLike, env: str, fps: float, settings: dict | None = None) -> dict:
+    """Write meta.json for episode files recorded elsewhere (the real cell): lists the successful,
+    uninterrupted episodes; failed or interrupted ones stay on disk but out of training."""
+    folder = Path(folder)
+    eps, first = [], None
+    for f in sorted(folder.glob("*.npz")):
+        ep = load_episode(f, keys=("state", "actions", "tactile"))
+        if ep["success"] and not ep["interrupted"]:
+            eps.append({"file": f.name, "task": ep["task"], "seed": ep["seed"], "steps": int(ep["state"].shape[0])})
+            first = first or f
+    if first is None:
+        raise UserError(f"'{folder}' holds no successful demonstrations; record some first.")
+    probe = load_episode(first)
+    H, W = probe["images"].shape[-2:]
+    meta = {"format_version": FORMAT_VERSION, "fps": fps, "env": env, "settings": settings or {"env": env},
+            "finished": True, "image_size": int(H) if H == W else [int(H), int(W)], "condition": None,
+            "n_cams": int(probe["images"].shape[1]), "state_dim": int(probe["state"].shape[1]),
+            "action_dim": int(probe["actions"].shape[1]), "tactile_shape": list(probe["tactile"].shape[1:]),
+            "sim_config": None, "tasks": {}, "episodes": eps}
+    write_metadata(folder, meta)
+    return meta
+
+
+def metadata_files(meta: dict) -> list[Path]:
+    """Paths of every episode listed in a metadata dict from `read_metadata`."""
+    return [Path(meta["folder"]) / e["file"] for e in meta["episodes"]]
+
+
+# ---------------------------------------------------------------------------------------------
+# collect: the scripted expert records demonstrations
+# ---------------------------------------------------------------------------------------------
+def attempt_seed(seed: int, task: str, attempt: int) -> int:
+    """Sim seed of attempt `attempt` (0, 1, ...) of `task` in a collect run with base `seed`.
+
+    Seeds of `collect --seed s` lie in [s * 10**6, s * 10**6 + 4 * 10**5): one block per task, so no two
+    episodes of a dataset share a seed, and evaluation can keep clear of them (e.g. seeds >= 10**9).
+    """
+    if task not in SEED_TASKS:
+        raise UserError(f"unknown task '{task}'; the tasks are {', '.join(SEED_TASKS)} (or 'all').")
+    if seed < 0:
+        raise UserError(f"--seed must be >= 0, got {seed}.")
+    if not 0 <= attempt < ATTEMPTS_PER_TASK:
+        raise ValueError(f"attempt {attempt} outside [0, {ATTEMPTS_PER_TASK})")
+    return seed * 10 * ATTEMPTS_PER_TASK + SEED_TASKS.index(task) * ATTEMPTS_PER_TASK + attempt
+
+
+def sim_env_factory(task: str, condition: str, image_size: int) -> tuple[Any, Any]:
+    """The simulator env of `task` and its oracle expert (the default `collect` factory)."""
+    import sim
+
+    env = sim.Env(task, condition=condition, image_size=image_size, render=True)
+    return env, sim.Expert(env, "oracle")
+
+
+def record_attempt(env: Any, expert: Any, task: str, seed: int) -> dict:
+    """Roll the expert out once from `seed`; the episode pairs the observation at t with the action applied at t."""
+    obs, info = env.reset(seed=seed)
+    expert.reset()
+    instruction = str(obs["instruction"])
+    frames: dict[str, list[np.ndarray]] = {k: [] for k in ARRAY_KEYS}
+    for _ in range(env.max_steps):
+        action = np.asarray(expert.act(obs), dtype=np.float32)  # [A]
+        # Copies: an env may hand out the same buffers every step.
+        frames["images"].append(np.array(obs["images"], dtype=np.uint8))  # [V, C, H, W]
+        frames["state"].append(np.array(obs["state"], dtype=np.float32))  # [S]
+        frames["tactile"].append(np.array(obs["tactile"], dtype=np.float32))  # [P, 7, 4]
+        frames["actions"].append(action.copy())
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    ep = {k: np.stack(v) for k, v in frames.items()}  # [T, ...]
+    ep.update(task=task, instruction=instruction, seed=int(seed), success=bool(info.get("success", False)),
+              env="sim", interrupted=False, format_version=FORMAT_VERSION)
+    return ep
+
+
+class _AttemptRunner:
+    """Runs attempts in one process, keeping the env of the current task (closed when the task changes)."""
+
+    def __init__(self, factory: Callable, condition: str, image_size: int, out: Path):
+        self.factory, self.condition, self.image_size, self.out = factory, condition, image_size, out
+        self.task, self.env, self.expert = None, None, None
+
+    def run(self, job: tuple[str, int, int]) -> dict:
+        task, attempt, seed = job
+        if task != self.task:
+            self.close()
+            self.env, self.expert = self.factory(task, self.condition, self.image_size)
+            self.task = task
+        ep = record_attempt(self.env, self.expert, task, seed)
+        name = None
+        if ep["success"]:
+            name = episode_name(task, seed)
+            save_episode(self.out / name, ep)
+        config = getattr(self.env, "config", None)
+        return {"task": task, "attempt": attempt, "seed": seed, "success": ep["success"], "file": name,
+                "steps": int(ep["state"].shape[0]),
+                "env_config": to_dict(config) if dataclasses.is_dataclass(config) else None}
+
+    def close(self) -> None:
+        if self.env is not None:
+            self.env.close()
+        self.task, self.env, self.expert = None, None, None
+
+
+def _worker_main(jobs: Any, results: Any, factory: Callable, condition: str, image_size: int, out: Path) -> None:
+    """Entry point of a collect worker process: attempts in, ("ok" | "user" | "error", payload) out."""
+    runner = _AttemptRunner(factory, condition, image_size, out)
+    try:
+        while (job := jobs.get()) is not None:
+            try:
+                results.put(("ok", runner.run(job)))
+            except UserError as e:
+                results.put(("user", str(e)))
+            except Exception:
+                results.put(("error", traceback.format_exc()))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        runner.close()
+
+
+class _InlinePool:
+    """workers=1: attempts run in this process, in the order submitted."""
+
+    def __init__(self, *args: Any):
+        self.runner, self.done = _AttemptRunner(*args), deque()
+
+    def submit(self, job: tuple) -> None:
+        self.done.append(self.runner.run(job))
+
+    def get(self) -> dict:
+        return self.done.popleft()
+
+    def close(self) -> None:
+        self.runner.close()
+
+
+class _ProcessPool:
+    """N spawned worker processes, each with its own env, fed one attempt at a time."""
+
+    def __init__(self, n: int, *args: Any):
+        ctx = mp.get_context("spawn")  # no fork: a forked pybullet/torch parent is not safe to copy
+        self.jobs, self.results = ctx.Queue(), ctx.Queue()
+        self.procs = [ctx.Process(target=_worker_main, args=(self.jobs, self.results, *args), daemon=True)
+                      for _ in range(n)]
+        for p in self.procs:
+            p.start()
+
+    def submit(self, job: tuple) -> None:
+        self.jobs.put(job)
+
+    def get(self) -> dict:
+        while True:
+            try:
+                kind, payload = self.results.get(timeout=1.0)
+                break
+            except queue.Empty:
+                dead = [p.exitcode for p in self.procs if p.exitcode is not None]
+                if dead:
+                    raise UserError(f"a collect worker died (exit code {dead[0]}; -9 is usually out of memory); "
+                                    f"whole episodes are kept, rerun the same command to resume.") from None
+        if kind == "user":
+            raise UserError(payload)
+        if kind == "error":
+            raise RuntimeError(f"a collect worker failed:\n{payload}")
+        return payload
+
+    def close(self) -> None:
+        for _ in self.procs:
+            self.jobs.put(None)
+        for p in self.procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.terminate()
+                p.join()
+
+
+def _read_meta_raw(out: Path) -> dict | None:
+    """meta.json of a folder being collected into, finished or not (None if there is none)."""
+    path = out / META_NAME
+    if not path.is_file():
+        return None
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise UserError(f"'{path}' is corrupted ({e}); delete it and rerun the same collect command.") from None
+    if not isinstance(meta, dict) or "settings" not in meta:
+        raise UserError(f"'{path}' was not written by collect; pass another --out.")
+    return meta
+
+
+def _read_attempt_log(path: Path) -> list[dict]:
+    """Records of attempts.jsonl; a last line cut short by a crash is ignored."""
+    if not path.is_file():
+        return []
+    records = []
+    for line in path.read_text().splitlines():
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return records
+
+
+def _append_line(path: Path, record: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers: int = 1, seed: int = 0,
+            condition: str = "normal", image_size: int = 64, progress: bool = True,
+            env_factory: Callable[[str, str, int], tuple[Any, Any]] = sim_env_factory,
+            max_attempts_factor: int = 3) -> dict:
+    """Record `episodes` successful oracle demonstrations of each task into `out` and write meta.json.
+
+    Resumable: episode files already in `out` count, failed attempts logged in attempts.jsonl are not
+    retried. At most `max_attempts_factor * episodes` attempts are made per task; a task that stays
+    short ends in a UserError after meta.json is written. `env_factory(task, condition, image_size)`
+    returns `(env, expert)`; it must be importable by name (it is sent to spawned workers).
+    Returns a summary: per task episodes / attempts / expert success rate, and the timing.
+    """
+    from tqdm import tqdm
+
+    tasks = list(dict.fromkeys(tasks))
+    if not tasks:
+        raise UserError("no task given; pass --tasks peg,chip,cap,wipe or --tasks all.")
+    for task in tasks:
+        attempt_seed(seed, task, 0)  # unknown task / bad seed -> UserError
+    if episodes < 1:
+        raise UserError(f"--episodes must be >= 1, got {episodes}.")
+    if workers < 1:
+        raise UserError(f"--workers must be >= 1, got {workers}.")
+    if image_size < 8:
+        raise UserError(f"--image-size must be >= 8, got {image_size}.")
+    if env_factory is sim_env_factory:
+        import sim
+
+        if condition not in sim.CONDITIONS:
+            raise UserError(f"unknown condition '{condition}'; the conditions are {', '.join(sim.CONDITIONS)}.")
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out '{out}' is a file; pass a folder.")
+    out.mkdir(parents=True, exist_ok=True)
+    cap = max_attempts_factor * episodes
+    if cap > ATTEMPTS_PER_TASK:
+        raise UserError(f"--episodes {episodes} is too many; at most {ATTEMPTS_PER_TASK // max_attempts_factor} a task.")
+    # meta.json is written first with finished=false, so a resumed run cannot mix settings either.
+    settings = {"env": "sim", "seed": seed, "condition": condition, "image_size": image_size, "expert": "oracle"}
+    old = _read_meta_raw(out)
+    if old is not None:
+        have = old.get("settings", {})
+        for k in settings:
+            if have.get(k) != settings[k]:
+                raise UserError(f"'{out}' already holds demonstrations collected with {k}={have.get(k)!r} (you asked "
+                                f"for {settings[k]!r}); pass another --out, or the same arguments to resume.")
+    else:
+        write_metadata(out, {"format_version": FORMAT_VERSION, "settings": settings, "finished": False, "episodes": []})
+
+    # Where each task stands: attempts with a whole file, attempts logged as failures.
+    log_path = out / ATTEMPTS_NAME
+    log = {(r["task"], r["attempt"]): r for r in _read_attempt_log(log_path)
+           if r.get("task") in SEED_TASKS and r.get("seed") == attempt_seed(seed, r["task"], r["attempt"])}
+    present = set(os.listdir(out))
+    succeeded = {t: [j for j in range(cap) if episode_name(t, attempt_seed(seed, t, j)) in present] for t in tasks}
+    failed = {t: {j for (lt, j), r in log.items() if lt == t and not r["success"] and j < cap} for t in tasks}
+    next_j = {t: 0 for t in tasks}
+    inflight = {t: 0 for t in tasks}
+
+    def next_job() -> tuple[str, int, int] | None:
+        # Hand out attempts in order of j, never more than the episodes still missing (see module docstring).
+        for t in tasks:
+            while len(succeeded[t]) + inflight[t] < episodes and next_j[t] < cap:
+                j = next_j[t]
+                next_j[t] += 1
+                if j in failed[t] or j in succeeded[t]:
+                    continue
+                inflight[t] += 1
+                return t, j, attempt_seed(seed, t, j)
+        return None
+
+    start_have = sum(min(len(v), episodes) for v in succeeded.values())
+    bar = tqdm(total=episodes * len(tasks), initial=start_have, unit="ep", desc="collect", disable=not progress,
+               dynamic_ncols=True)
+    n_run = n_ok = 0
+    env_config = old.get("sim_config") if old else None
+    t0 = time.perf_counter()
+    args = (env_factory, condition, image_size, out)
+    pool = _InlinePool(*args) if workers == 1 else _ProcessPool(workers, *args)
+    try:
+        pending = 0
+        while True:
+            while pending < workers and (job := next_job()) is not None:
+                pool.submit(job)
+                pending += 1
+            if pending == 0:
+                break
+            r = pool.get()
+            pending -= 1
+            t = r["task"]
+            inflight[t] -= 1
+            cfg = r.pop("env_config", None)
+            env_config = env_config or cfg
+            _append_line(log_path, r)
+            log[(t, r["attempt"])] = r
+            (succeeded[t].append if r["success"] else failed[t].add)(r["attempt"])
+            n_run, n_ok = n_run + 1, n_ok + int(r["success"])
+            bar.update(int(r["success"]))
+            bar.set_postfix(expert=f"{n_ok / n_run:.0%}", attempts=n_run)
+    finally:
+        pool.close()
+        bar.close()
+    seconds = time.perf_counter() - t0
+
+    # meta.json: tasks collected before under the same settings but not asked for now are kept.
+    kept_old = [e for e in (old or {}).get("episodes", []) if e["task"] not in tasks]
+    new = []
+    for t in tasks:
+        for j in sorted(succeeded[t])[:episodes]:
+            s = attempt_seed(seed, t, j)
+            steps = log.get((t, j), {}).get("steps")
+            if steps is None:  # file from a run whose log was lost
+                steps = int(load_episode(out / episode_name(t, s), keys=("state",))["state"].shape[0])
+            new.append({"file": episode_name(t, s), "task": t, "seed": s, "attempt": j, "steps": steps})
+    per_task = dict((old or {}).get("tasks", {}))
+    for t in tasks:
+        tried = sorted(set(succeeded[t]) | failed[t])
+        per_task[t] = {"target": episodes, "episodes": min(len(succeeded[t]), episodes), "attempts": len(tried),
+                       "failed_seeds": sorted(attempt_seed(seed, t, j) for j in failed[t])}
+    probe = load_episode(out / new[0]["file"], keys=("images", "state", "actions", "tactile")) if new else None
+    meta = {
+        "format_version": FORMAT_VERSION, "fps": FPS, "env": "sim", "settings": settings, "finished": True,
+        "image_size": image_size, "condition": condition,
+        "n_cams": int(probe["images"].shape[1]) if probe else None,
+        "state_dim": int(probe["state"].shape[1]) if probe else None,
+        "action_dim": int(probe["actions"].shape[1]) if probe else None,
+        "tactile_shape": list(probe["tactile"].shape[1:]) if probe else None,
+        "sim_config": env_config, "tasks": per_task,
+        "episodes": sorted(kept_old + new, key=lambda e: (e["task"], e["seed"])),
+    }
+    write_metadata(out, meta)
+    summary = {"out": str(out), "seconds": seconds, "attempts_run": n_run, "successes_run": n_ok,
+               "episodes_per_s": n_ok / seconds if seconds > 0 else 0.0,
+               "tasks": {t: {"episodes": per_task[t]["episodes"], "attempts": per_task[t]["attempts"],
+                             "success_rate": (len(succeeded[t]) / max(1, len(succeeded[t]) + len(failed[t])))}
+                         for t in tasks}}
+    short = [t for t in tasks if per_task[t]["episodes"] < episodes]
+    if short:
+        t = short[0]
+        raise UserError(f"the oracle expert succeeded in only {per_task[t]['episodes']} of {per_task[t]['attempts']} "
+                        f"attempts on task '{t}' (cap {cap}); the episodes so far are kept in '{out}', "
+                        f"check the simulator or ask for fewer --episodes.")
+    return summary
+
+
+# ---------------------------------------------------------------------------------------------
+# normalization
+# ---------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class Normalizer:
+    """Quantile normalization of state and actions, as pi0.5: x -> 2 (x - q01) / (q99 - q01) - 1.
+
+    Fields are per-dimension 1st and 99th percentiles over all time steps of the training episodes.
+    A dimension whose range is below `min_range` (a gripper that never moves) is only shifted, so its
+    constant value maps to 0 instead of dividing by zero. Normalized values are clipped to
+    [-clip, clip]: 1.5 lets the policy reach 25 % of the range beyond the 1-99 % band and stops a rare
+    outlier (or an out-of-range state at rollout) from producing a huge input. `unnormalize_actions`
+    does not clip. Tactile is not normalized: the pads already report [0, 1].
+    """
+
+    state_q01: np.ndarray  # [S]
+    state_q99: np.ndarray  # [S]
+    action_q01: np.ndarray  # [A]
+    action_q99: np.ndarray  # [A]
+    clip: float = 1.5
+    min_range: float = 1e-6
+
+    def __post_init__(self) -> None:
+        for f in ("state_q01", "state_q99", "action_q01", "action_q99"):
+            setattr(self, f, np.asarray(getattr(self, f), dtype=np.float32).reshape(-1))
+        if self.state_q01.shape != self.state_q99.shape or self.action_q01.shape != self.action_q99.shape:
+            raise ValueError("q01 and q99 must have the same length")
+        if (self.state_q99 < self.state_q01).any() or (self.action_q99 < self.action_q01).any():
+            raise ValueError("q99 must be >= q01 in every dimension")
+
+    @classmethod
+    def fit(cls, state: np.ndarray, actions: np.ndarray, **kw: Any) -> "Normalizer":
+        """Statistics of state [N, S] and actions [N, A] rows."""
+        sq = np.quantile(np.asarray(state, np.float64), [0.01, 0.99], axis=0)  # [2, S]
+        aq = np.quantile(np.asarray(actions, np.float64), [0.01, 0.99], axis=0)  # [2, A]
+        return cls(sq[0], sq[1], aq[0], aq[1], **kw)
+
+    @classmethod
+    def from_episodes(cls, files: Sequence[str | os.PathLike], **kw: Any) -> "Normalizer":
+        """Statistics of the state and action rows of every step of `files` (reads only those arrays)."""
+        eps = [load_episode(f, keys=("state", "actions")) for f in files]
+        if not eps:
+            raise UserError("no training episodes to compute normalization statistics from; collect some first.")
+        return cls.fit(np.concatenate([e["state"] for e in eps]), np.concatenate([e["actions"] for e in eps]), **kw)
+
+    @property
+    def state_dim(self) -> int:
+        return len(self.state_q01)
+
+    @property
+    def action_dim(self) -> int:
+        return len(self.action_q01)
+
+    def _bounds(self, q01: np.ndarray, q99: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        flat = (q99 - q01) < self.min_range
+        return np.where(flat, q01 - 1, q01), np.where(flat, q01 + 1, q99)
+
+    def _apply(self, x: Any, q01: np.ndarray, q99: np.ndarray, inverse: bool) -> Any:
+        lo, hi = self._bounds(q01, q99)
+        if isinstance(x, np.ndarray):
+            dtype = x.dtype if x.dtype.kind == "f" else np.float32
+            lo, hi = lo.astype(dtype), hi.astype(dtype)
+        else:  # torch tensor
+            import torch
+
+            lo = torch.as_tensor(lo, dtype=x.dtype, device=x.device)
+            hi = torch.as_tensor(hi, dtype=x.dtype, device=x.device)
+        if inverse:
+            return (x + 1) / 2 * (hi - lo) + lo
+        y = 2 * (x - lo) / (hi - lo) - 1
+        return y.clip(-self.clip, self.clip)
+
+    def normalize_state(self, x: Any) -> Any:
+        """[..., S] raw -> normalized (numpy or torch)."""
+        return self._apply(x, self.state_q01, self.state_q99, inverse=False)
+
+    def normalize_actions(self, x: Any) -> Any:
+        """[..., A] raw -> normalized (numpy or torch)."""
+        return self._apply(x, self.action_q01, self.action_q99, inverse=False)
+
+    def unnormalize_actions(self, x: Any) -> Any:
+        """[..., A] normalized -> raw joint targets and gripper (numpy or torch); no clipping."""
+        return self._apply(x, self.action_q01, self.action_q99, inverse=True)
+
+    def state_dict(self) -> dict:
+        """Plain tensors and floats, loadable with torch.load(weights_only=True)."""
+        import torch
+
+        d = {k: torch.from_numpy(getattr(self, k).copy()) for k in ("state_q01", "state_q99", "action_q01", "action_q99")}
+        return {**d, "clip": float(self.clip), "min_range": float(self.min_range)}
+
+    @classmethod
+    def from_state_dict(cls, d: dict) -> "Normalizer":
+        """Inverse of `state_dict` (tensors, arrays or lists)."""
+        keys = ("state_q01", "state_q99", "action_q01", "action_q99")
+        missing = [k for k in keys if k not in d]
+        if missing:
+            raise UserError(f"the checkpoint's normalization statistics lack {', '.join(missing)}; "
+                            f"it was not written by this code's train, retrain it.")
+        vals = {k: np.asarray(d[k].cpu().numpy() if hasattr(d[k], "cpu") else d[k], np.float32) for k in keys}
+        return cls(**vals, clip=float(d.get("clip", 1.5)), min_range=float(d.get("min_range", 1e-6)))
+
+
+# ---------------------------------------------------------------------------------------------
+# train / validation split
+# ---------------------------------------------------------------------------------------------
+def split_episodes(data: str | os.PathLike | dict, val_fraction: float = 0.1, seed: int = 0
+                   ) -> tuple[list[Path], list[Path]]:
+    """Split the episodes of a data folder (or its `read_metadata` dict) into train and validation files.
+
+    By episode, stratified per task, fixed by `seed` (each task draws from its own Generator, so adding
+    a task does not move the others). Each task keeps at least one training episode, so a task with one
+    episode has none in validation, and the validation list may be empty.
+    """
+    if not 0.0 <= val_fraction < 1.0:
+        raise UserError(f"the validation fraction must be in [0, 1), got {val_fraction}.")
+    meta = data if isinstance(data, dict) else read_metadata(data)
+    folder = Path(meta["folder"])
+    by_task: dict[str, list[dict]] = {}
+    for e in meta["episodes"]:
+        by_task.setdefault(e["task"], []).append(e)
+    train, val = [], []
+    for task in sorted(by_task):
+        eps = sorted(by_task[task], key=lambda e: e["file"])
+        n = len(eps)
+        n_val = min(n - 1, int(round(val_fraction * n)))
+        rng = np.random.default_rng([seed, zlib.crc32(task.encode())])
+        order = rng.permutation(n)
+        val_set = set(order[:n_val].tolist())
+        for i, e in enumerate(eps):
+            (val if i in val_set else train).append(folder / e["file"])
+    return train, val
+
+
+# ---------------------------------------------------------------------------------------------
+# windowing: which rows of an episode make the sample at step t
+# ---------------------------------------------------------------------------------------------
+def window_indices(T: Any, t: Any, history: int = 10, offsets: Sequence[int] = (5, 10, 15, 20),
+                   horizon: int = 20) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Row indices inside an episode of length T for the sample at step t; vectorized over t (and T).
+
+    For t of shape [B] (or a scalar, then the leading axis is dropped):
+      hist   [B, K]  t-K+1 ... t; steps before the episode start repeat frame 0
+      future [B, F]  t + offsets, clamped to the last frame T-1
+      act    [B, L]  t ... t+L-1, past the end repeating the last action T-1
+      mask   [B, L]  True where t+i < T (a real action, not padding)
+    """
+    t = np.asarray(t, dtype=np.int64)[..., None]  # [B, 1]
+    T = np.asarray(T, dtype=np.int64)[..., None]  # [B, 1]
+    hist = np.maximum(t + np.arange(-history + 1, 1), 0)  # [B, K]
+    future = np.minimum(t + np.asarray(offsets, dtype=np.int64), T - 1)  # [B, F]
+    steps = t + np.arange(horizon)  # [B, L]
+    mask = steps < T  # [B, L]
+    act = np.minimum(steps, T - 1)  # [B, L]
+    return hist, future, act, mask
+
+
+# ---------------------------------------------------------------------------------------------
+# dataset
+# ---------------------------------------------------------------------------------------------
+CACHE_VERSION = 1
+
+
+def _cache_key(files: Sequence[Path]) -> str:
+    """Hash of the absolute paths, sizes and modification times of `files`, in order."""
+    h = hashlib.sha256(f"foretac-cache-{CACHE_VERSION}\n".encode())
+    for f in files:
+        try:
+            st = f.stat()
+        except FileNotFoundError:
+            raise UserError(f"episode file '{f}' does not exist; rerun collect to regenerate it.") from None
+        h.update(f"{f.resolve()}|{st.st_size}|{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()[:20]
+
+
+def build_cache(files: Sequence[Path], cache_dir: Path) -> Path:
+    """Decompress `files` once into `cache_dir/<key>/` (atomic: built in a temporary folder, then renamed).
+
+    Layout: images.u8 (raw uint8 rows [N, V, C, H, W]), state.npy [N, S], actions.npy [N, A],
+    tactile.npy [N, P, 7, 4] (raw, not normalized) and manifest.json (episode starts, lengths, tasks,
+    instructions, image shape). Caches of file sets that changed since are deleted.
+    """
+    files = [Path(f) for f in files]
+    key = _cache_key(files)
+    final = cache_dir / key
+    if (final / "manifest.json").is_file():
+        return final
+    try:
+        cache_dir.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(dir=cache_dir, prefix=".build-"))
+    except OSError as e:
+        raise UserError(f"cannot write the dataset cache in '{cache_dir}' ({e}); pass a writable cache folder.") from None
+    try:
+        small: dict[str, list[np.ndarray]] = {"state": [], "actions": [], "tactile": []}
+        manifest: dict[str, Any] = {"files": [str(f.resolve()) for f in files], "lengths": [], "tasks": [],
+                                    "instructions": [], "image_shape": None}
+        with open(tmp / "images.u8", "wb") as fimg:
+            for f in files:
+                ep = load_episode(f)
+                shape = list(ep["images"].shape[1:])  # [V, C, H, W]
+                if manifest["image_shape"] is None:
+                    manifest["image_shape"] = shape
+                    dims = [ep[k].shape[1:] for k in small]
+                elif shape != manifest["image_shape"] or [ep[k].shape[1:] for k in small] != dims:
+                    raise UserError(f"episode file '{f}' has images {shape} (or state/action/tactile sizes) unlike "
+                                    f"the first episode's {manifest['image_shape']}; use episodes of one collect run.")
+                fimg.write(np.ascontiguousarray(ep["images"]).data)
+                for k in small:
+                    small[k].append(ep[k])
+                manifest["lengths"].append(int(ep["state"].shape[0]))
+                manifest["tasks"].append(ep["task"])
+                manifest["instructions"].append(ep["instruction"])
+        for k, v in small.items():
+            np.save(tmp / f"{k}.npy", np.concatenate(v))
+        (tmp / "manifest.json").write_text(json.dumps(manifest))
+        try:
+            os.replace(tmp, final)
+        except OSError:  # another process (a DDP rank) finished the same cache first
+            if not (final / "manifest.json").is_file():
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    _prune_stale(cache_dir)
+    return final
+
+
+def _prune_stale(cache_dir: Path) -> None:
+    """Delete caches whose episode files changed or disappeared (their key no longer matches)."""
+    for d in cache_dir.iterdir():
+        if d.name.startswith(".") or not (d / "manifest.json").is_file():
+            continue
+        try:
+            files = [Path(f) for f in json.loads((d / "manifest.json").read_text())["files"]]
+            stale = any(not f.is_file() for f in files) or _cache_key(files) != d.name
+        except (OSError, ValueError, KeyError, UserError):
+            stale = True
+        if stale:
+            shutil.rmtree(d, ignore_errors=True)
+
+
+class EpisodeDataset:
+    """Map-style dataset (works with torch's DataLoader) over every time step of a list of episode files.
+
+    Item i is step t of one episode (rows are episodes back to back, in the order of `files`):
+
+        images t        state t (norm.)     tactile t-K+1 .. t     future tactile t+5 .. t+20
+                                            (before 0: frame 0)    (past the end: last frame)
+        actions t .. t+L-1 (normalized; past the end: last action repeated, actions_mask False)
+
+    `get_batch(indices)` gathers a whole batch with one index per array and is what training should
+    call; `__getitem__` + `collate` give the same batch one item at a time.
+    """
+
+    def __init__(self, files: Sequence[str | os.PathLike], normalizer: Normalizer, horizon: int = 20,
+                 history: int = 10, offsets: Sequence[int] = (5, 10, 15, 20), cache_dir: str | os.PathLike | None = None):
+        self._fd, self._fd_pid = None, None  # image cache file, opened lazily by each process
+        files = [Path(f) for f in files]
+        if not files:
+            raise UserError("the dataset has no episode files; collect demonstrations first.")
+        self.normalizer, self.horizon, self.history, self.offsets = normalizer, horizon, history, tuple(offsets)
+        cache_root = Path(cache_dir) if cache_dir is not None else files[0].parent / CACHE_NAME
+        self.cache = build_cache(files, cache_root)
+        m = json.loads((self.cache / "manifest.json").read_text())
+        self.files = files
+        self.lengths = np.asarray(m["lengths"], dtype=np.int64)  # [E]
+        self.starts = np.concatenate([[0], np.cumsum(self.lengths)[:-1]]).astype(np.int64)  # [E]
+        self.tasks, self.instructions = m["tasks"], m["instructions"]
+        self.image_shape = tuple(m["image_shape"])  # (V, C, H, W)
+        self._row_bytes = int(np.prod(self.image_shape))
+        state = np.load(self.cache / "state.npy")  # [N, S]
+        actions = np.load(self.cache / "actions.npy")  # [N, A]
+        if state.shape[1] != normalizer.state_dim or actions.shape[1] != normalizer.action_dim:
+            raise UserError(f"the episodes have state/action sizes {state.shape[1]}/{actions.shape[1]} but the "
+                            f"normalization statistics {normalizer.state_dim}/{normalizer.action_dim}; "
+                            f"use statistics of the same dataset.")
+        self.state = normalizer.normalize_state(state).astype(np.float32)  # [N, S]
+        self.actions = normalizer.normalize_actions(actions).astype(np.float32)  # [N, A]
+        self.tactile = np.load(self.cache / "tactile.npy")  # [N, P, 7, 4]
+
+    def __len__(self) -> int:
+        return int(self.lengths.sum())
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.lengths)
+
+    def locate(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Global rows [B] -> (episode index [B], step t within it [B])."""
+        ep = np.searchsorted(self.starts, rows, side="right") - 1  # [B]
+        return ep, rows - self.starts[ep]
+
+    def _images(self, rows: np.ndarray) -> np.ndarray:
+        """Image rows [B] -> uint8 [B, V, C, H, W], read with preadv (positioned, safe after fork)."""
+        if self._fd is None or self._fd_pid != os.getpid():
+            self._fd, self._fd_pid = os.open(self.cache / "images.u8", os.O_RDONLY), os.getpid()
+        out = np.empty((len(rows), *self.image_shape), dtype=np.uint8)  # [B, V, C, H, W]
+        flat = out.reshape(len(rows), self._row_bytes)
+        for i, r in enumerate(rows.tolist()):
+            n = os.preadv(self._fd, [flat[i]], r * self._row_bytes)
+            if n != self._row_bytes:
+                raise UserError(f"the dataset cache '{self.cache}' is truncated; delete it and rerun.")
+        return out
+
+    def get_batch(self, indices: Sequence[int] | np.ndarray) -> dict:
+        """Batch of items `indices` [B]: one fancy index per array (see the class docstring for the keys)."""
+        import torch
+
+        rows = np.asarray(indices, dtype=np.int64).reshape(-1)  # [B]
+        if rows.size and (rows.min() < 0 or rows.max() >= len(self)):
+            raise IndexError(f"dataset index out of range [0, {len(self)})")
+        ep, t = self.locate(rows)
+        start = self.starts[ep][:, None]  # [B, 1]
+        hist, future, act, mask = window_indices(self.lengths[ep], t, self.history, self.offsets, self.horizon)
+        return {
+            "images": torch.from_numpy(self._images(rows)),  # [B, V, C, H, W] uint8
+            "instruction": [self.instructions[e] for e in ep.tolist()],
+            "task": [self.tasks[e] for e in ep.tolist()],
+            "state": torch.from_numpy(self.state[rows]),  # [B, S]
+            "tactile": torch.from_numpy(self.tactile[start + hist]),  # [B, K, P, 7, 4]
+            "tactile_future": torch.from_numpy(self.tactile[start + future]),  # [B, F, P, 7, 4]
+            "actions": torch.from_numpy(self.actions[start + act]),  # [B, L, A]
+            "actions_mask": torch.from_numpy(mask),  # [B, L] bool
+        }
+
+    def __getitem__(self, i: int) -> dict:
+        """One item, the same keys as a batch without the batch axis."""
+        import torch
+
+        if not 0 <= i < len(self):
+            raise IndexError(f"dataset index {i} out of range [0, {len(self)})")
+        e, t = (int(v[0]) for v in self.locate(np.array([i])))
+        s = int(self.starts[e])
+        hist, future, act, mask = window_indices(int(self.lengths[e]), t, self.history, self.offsets, self.horizon)
+        return {
+            "images": torch.from_numpy(self._images(np.array([i]))[0]),  # [V, C, H, W]
+            "instruction": self.instructions[e],
+            "task": self.tasks[e],
+            "state": torch.from_numpy(self.state[i].copy()),  # [S]
+            "tactile": torch.from_numpy(self.tactile[s + hist]),  # [K, P, 7, 4]
+            "tactile_future": torch.from_numpy(self.tactile[s + future]),  # [F, P, 7, 4]
+            "actions": torch.from_numpy(self.actions[s + act]),  # [L, A]
+            "actions_mask": torch.from_numpy(mask),  # [L]
+        }
+
+    def close(self) -> None:
+        if self._fd is not None and self._fd_pid == os.getpid():
+            os.close(self._fd)
+        self._fd = self._fd_pid = None
+
+    def __del__(self) -> None:
+        self.close()
+
+    def __getstate__(self) -> dict:  # a DataLoader worker opens its own file descriptor
+        return {**self.__dict__, "_fd": None, "_fd_pid": None}
+
+
+def collate(samples: Sequence[dict]) -> dict:
+    """Stack items from `EpisodeDataset.__getitem__` into a batch (strings become lists)."""
+    import torch
+
+    return {k: [s[k] for s in samples] if isinstance(samples[0][k], str) else torch.stack([s[k] for s in samples])
+            for k in samples[0]}
+
+
+class BatchSampler:
+    """Batches of dataset indices, epoch after epoch, for `EpisodeDataset.get_batch`.
+
+    The order of epoch e is a permutation drawn from `np.random.default_rng([seed, e])`, so step n's batch
+    depends only on (seed, n): `iter_from(n)` resumes a run exactly. With `world_size` > 1 each rank
+    takes every world_size-th index of the permutation (DDP). A rank with fewer indices than
+    `batch_size` gets all of them each step.
+    """
+
+    def __init__(self, n: int, batch_size: int, seed: int, rank: int = 0, world_size: int = 1):
+        if n < world_size or batch_size < 1 or not 0 <= rank < world_size:
+            raise ValueError(f"bad sampler: n={n}, batch_size={batch_size}, rank={rank}, world_size={world_size}")
+        self.n, self.batch_size, self.seed, self.rank, self.world_size = n, batch_size, seed, rank, world_size
+        self.per_rank = n // world_size
+        self.steps_per_epoch = max(1, self.per_rank // batch_size)
+
+    def __len__(self) -> int:
+        return self.steps_per_epoch
+
+    def epoch_order(self, epoch: int) -> np.ndarray:
+        """This rank's indices for `epoch`, in order [per_rank]."""
+        perm = np.random.default_rng([self.seed, epoch]).permutation(self.n)
+        return perm[: self.per_rank * self.world_size][self.rank::self.world_size]
+
+    def iter_from(self, step: int = 0) -> Iterator[np.ndarray]:
+        """Endless batches [B] starting at global step `step`."""
+        epoch, pos = divmod(step, self.steps_per_epoch)
+        while True:
+            order = self.epoch_order(epoch)
+            b = min(self.batch_size, len(order))
+            for k in range(pos, self.steps_per_epoch):
+                yield order[k * b:(k + 1) * b]
+            epoch, pos = epoch + 1, 0
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        return self.iter_from(0)

@@ -1,0 +1,450 @@
+"""Tests of data.py: episode files, metadata, collect (against a small fake env), windowing, normalization,
+split, the cached dataset and its batches.
+
+Run: .venv/bin/python -m pytest tests/test_data.py -q
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import data  # noqa: E402
+from common import UserError  # noqa: E402
+
+IMG = 8  # image size of the fake env
+
+
+# ---------------------------------------------------------------------------------------------
+# a fake env with the interface of sim.Env: a seeded random walk whose outcome depends on the seed
+# ---------------------------------------------------------------------------------------------
+class FakeEnv:
+    max_steps = 40
+
+    def __init__(self, task: str, condition: str = "normal", image_size: int = IMG, fail_every: int = 4):
+        self.task, self.image_size, self.fail_every = task, image_size, fail_every
+        self.resets = 0
+
+    def _obs(self) -> dict:
+        return {"images": self.rng.integers(0, 256, (2, 3, self.image_size, self.image_size), dtype=np.uint8),
+                "state": self.q.astype(np.float32),
+                "tactile": self.rng.random((2, 7, 4), dtype=np.float32),
+                "instruction": f"do {self.task}"}
+
+    def reset(self, seed: int):
+        self.resets += 1
+        self.rng = np.random.default_rng(seed)
+        self.seed, self.t = seed, 0
+        self.length = 5 + seed % 7  # episodes of different lengths
+        self.q = self.rng.normal(size=7)
+        return self._obs(), {}
+
+    def step(self, action):
+        self.q = self.q + 0.1 * (np.asarray(action) - self.q) + 0.01 * self.rng.normal(size=7)
+        self.t += 1
+        done = self.t >= self.length
+        return self._obs(), 0.0, done, False, {"success": done and self.seed % self.fail_every != 1 % self.fail_every}
+
+    def close(self) -> None:
+        pass
+
+
+class FakeExpert:
+    def __init__(self, env: FakeEnv):
+        self.env = env
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, obs: dict) -> np.ndarray:
+        a = -obs["state"].copy()
+        a[6] = float(obs["tactile"].mean() > 0.5)  # gripper in [0, 1]
+        return a
+
+
+def fake_factory(task: str, condition: str, image_size: int):
+    env = FakeEnv(task, condition, image_size)
+    return env, FakeExpert(env)
+
+
+def failing_factory(task: str, condition: str, image_size: int):
+    env = FakeEnv(task, condition, image_size, fail_every=1)  # every seed fails
+    return env, FakeExpert(env)
+
+
+def make_episode(T: int = 6, seed: int = 0, task: str = "peg", size: int = IMG) -> dict:
+    rng = np.random.default_rng(seed)
+    return {"images": rng.integers(0, 256, (T, 2, 3, size, size), dtype=np.uint8),
+            "state": rng.normal(size=(T, 7)).astype(np.float32),
+            "actions": rng.normal(size=(T, 7)).astype(np.float32),
+            "tactile": rng.random((T, 2, 7, 4), dtype=np.float32),
+            "task": task, "instruction": f"do {task}", "seed": seed, "success": True, "env": "sim",
+            "interrupted": False}
+
+
+def episodes_equal(a: Path, b: Path) -> bool:
+    ea, eb = data.load_episode(a), data.load_episode(b)
+    return all(np.array_equal(ea[k], eb[k]) if isinstance(ea[k], np.ndarray) else ea[k] == eb[k] for k in ea)
+
+
+# ---------------------------------------------------------------------------------------------
+# episode files
+# ---------------------------------------------------------------------------------------------
+def test_save_load_round_trip(tmp_path):
+    ep = make_episode(T=7)
+    path = data.save_episode(tmp_path / "peg_000000.npz", ep)
+    assert sorted(os.listdir(tmp_path)) == ["peg_000000.npz"]  # no stray temporary, no doubled .npz suffix
+    back = data.load_episode(path)
+    for k in data.ARRAY_KEYS:
+        assert back[k].dtype == ep[k].dtype and np.array_equal(back[k], ep[k])
+    assert (back["task"], back["instruction"], back["seed"], back["success"], back["env"]) == \
+        ("peg", "do peg", 0, True, "sim")
+    assert back["format_version"] == data.FORMAT_VERSION
+    part = data.load_episode(path, keys=("state",))
+    assert "images" not in part and part["state"].shape == (7, 7)
+
+
+def test_save_rejects_malformed_episode(tmp_path):
+    ep = make_episode()
+    ep["actions"] = ep["actions"][:-1]  # one step short
+    with pytest.raises(ValueError, match="lengths"):
+        data.save_episode(tmp_path / "x.npz", ep)
+    ep = make_episode()
+    ep["images"] = ep["images"].astype(np.float32)
+    with pytest.raises(ValueError, match="dtype"):
+        data.save_episode(tmp_path / "x.npz", ep)
+    assert not list(tmp_path.iterdir())
+
+
+def test_truncated_and_corrupted_files_name_the_file(tmp_path):
+    path = data.save_episode(tmp_path / "peg_000001.npz", make_episode(T=20))
+    raw = path.read_bytes()
+    truncated = tmp_path / "truncated.npz"
+    truncated.write_bytes(raw[: len(raw) // 2])
+    corrupted = tmp_path / "corrupted.npz"
+    mid = len(raw) // 2
+    corrupted.write_bytes(raw[:mid] + bytes(b ^ 0xFF for b in raw[mid:mid + 64]) + raw[mid + 64:])
+    empty = tmp_path / "empty.npz"
+    empty.write_bytes(b"")
+    for bad in (truncated, corrupted, empty):
+        with pytest.raises(UserError, match="corrupted or truncated") as e:
+            data.load_episode(bad)
+        assert str(bad) in str(e.value) and "rerun collect" in str(e.value)
+    np.savez(tmp_path / "nokeys.npz", images=np.zeros(3))
+    with pytest.raises(UserError, match="missing"):
+        data.load_episode(tmp_path / "nokeys.npz")
+    with pytest.raises(UserError, match="does not exist"):
+        data.load_episode(tmp_path / "absent.npz")
+
+
+def test_atomic_write_leaves_nothing_on_error(tmp_path, monkeypatch):
+    def boom(f, **arrays):
+        f.write(b"PK partial bytes")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "savez_compressed", boom)
+    with pytest.raises(OSError, match="disk full"):
+        data.save_episode(tmp_path / "peg_000002.npz", make_episode())
+    assert list(tmp_path.iterdir()) == []
+
+
+# ---------------------------------------------------------------------------------------------
+# windowing
+# ---------------------------------------------------------------------------------------------
+def test_window_indices_hand_computed():
+    T = 12
+    hist, fut, act, mask = data.window_indices(T, 0)
+    assert hist.tolist() == [0] * 10
+    assert fut.tolist() == [5, 10, 11, 11]
+    assert act.tolist() == list(range(12)) + [11] * 8
+    assert mask.tolist() == [True] * 12 + [False] * 8
+
+    hist, fut, act, mask = data.window_indices(T, 3)
+    assert hist.tolist() == [0, 0, 0, 0, 0, 0, 0, 1, 2, 3]  # t-9..t = -6..3, before the start -> frame 0
+    assert fut.tolist() == [8, 11, 11, 11]
+    assert act.tolist() == list(range(3, 12)) + [11] * 11
+    assert mask.tolist() == [True] * 9 + [False] * 11
+
+    hist, fut, act, mask = data.window_indices(T, 11)  # last step
+    assert hist.tolist() == list(range(2, 12))
+    assert fut.tolist() == [11] * 4
+    assert act.tolist() == [11] * 20
+    assert mask.tolist() == [True] + [False] * 19
+
+    # vectorized over t with per-row T gives the same rows
+    hist, fut, act, mask = data.window_indices(np.array([12, 30]), np.array([3, 25]), history=3, offsets=(2, 4),
+                                               horizon=6)
+    assert hist.tolist() == [[1, 2, 3], [23, 24, 25]]
+    assert fut.tolist() == [[5, 7], [27, 29]]
+    assert act.tolist() == [[3, 4, 5, 6, 7, 8], [25, 26, 27, 28, 29, 29]]
+    assert mask.tolist() == [[True] * 6, [True] * 5 + [False]]
+
+
+# ---------------------------------------------------------------------------------------------
+# normalization
+# ---------------------------------------------------------------------------------------------
+def test_normalizer_quantiles_and_round_trip():
+    x = np.arange(101, dtype=np.float32)[:, None].repeat(7, 1)  # [101, 7] values 0..100
+    x[:, 6] = 1.0  # a gripper that never moves
+    norm = data.Normalizer.fit(x, 2 * x)
+    np.testing.assert_allclose(norm.state_q01[:6], 1.0)
+    np.testing.assert_allclose(norm.state_q99[:6], 99.0)
+    np.testing.assert_allclose(norm.action_q99[:6], 198.0)
+    y = norm.normalize_state(x)
+    np.testing.assert_allclose(y[[1, 50, 99], 0], [-1.0, 0.0, 1.0], atol=1e-6)
+    assert np.all(y[:, 6] == 0.0)  # constant dimension -> 0, no division by zero
+    assert y.min() >= -1.5 and y.max() <= 1.5
+    a = np.random.default_rng(0).uniform(0, 200, size=(5, 7)).astype(np.float32)
+    a[:, 6] = 2.0
+    np.testing.assert_allclose(norm.unnormalize_actions(norm.normalize_actions(a)), a, rtol=1e-5, atol=1e-4)
+    at = torch.from_numpy(a)
+    np.testing.assert_allclose(norm.normalize_actions(at).numpy(), norm.normalize_actions(a), atol=1e-6)
+    np.testing.assert_allclose(norm.unnormalize_actions(norm.normalize_actions(at)).numpy(), a, rtol=1e-5, atol=1e-4)
+    # clipped far outside the training range
+    assert norm.normalize_state(np.full((1, 7), 1e6, np.float32))[0, 0] == 1.5
+
+
+def test_normalizer_state_dict_survives_weights_only_checkpoint(tmp_path):
+    rng = np.random.default_rng(1)
+    norm = data.Normalizer.fit(rng.normal(size=(50, 7)), rng.normal(size=(50, 7)), clip=2.0)
+    torch.save({"normalizer": norm.state_dict()}, tmp_path / "ckpt.pt")
+    back = data.Normalizer.from_state_dict(torch.load(tmp_path / "ckpt.pt", weights_only=True)["normalizer"])
+    for k in ("state_q01", "state_q99", "action_q01", "action_q99"):
+        np.testing.assert_array_equal(getattr(back, k), getattr(norm, k))
+    assert back.clip == 2.0
+    with pytest.raises(UserError, match="lack"):
+        data.Normalizer.from_state_dict({"state_q01": [0.0]})
+
+
+# ---------------------------------------------------------------------------------------------
+# collect with the fake env, metadata, split
+# ---------------------------------------------------------------------------------------------
+def run_collect(out: Path, workers: int = 1, episodes: int = 3, tasks=("peg", "chip"), factory=fake_factory, **kw):
+    return data.collect(list(tasks), episodes, out, workers=workers, seed=0, image_size=IMG, progress=False,
+                        env_factory=factory, **kw)
+
+
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory):
+    """One fake collection shared by the dataset tests: 2 tasks x 3 episodes."""
+    out = tmp_path_factory.mktemp("demos")
+    run_collect(out)
+    return out
+
+
+def test_collect_writes_episodes_and_metadata(collected):
+    meta = data.read_metadata(collected)
+    assert meta["finished"] and meta["fps"] == 60 and meta["image_size"] == IMG and meta["n_cams"] == 2
+    assert (meta["state_dim"], meta["action_dim"], meta["tactile_shape"]) == (7, 7, [2, 7, 4])
+    files = data.metadata_files(meta)
+    assert len(files) == 6 and all(f.is_file() for f in files)
+    # the fake expert fails every seed with seed % 4 == 1 (attempt 1 of peg); only successes are kept
+    assert meta["tasks"]["peg"]["failed_seeds"] == [1]
+    assert [e["seed"] for e in meta["episodes"] if e["task"] == "peg"] == [0, 2, 3]
+    for e, f in zip(meta["episodes"], files):
+        ep = data.load_episode(f)
+        assert ep["success"] and ep["task"] == e["task"] and ep["seed"] == e["seed"]
+        assert ep["state"].shape[0] == e["steps"] == 5 + e["seed"] % 7
+        # the action at t is the one the expert chose from the observation at t
+        assert np.allclose(ep["actions"][:, :6], -ep["state"][:, :6])
+    lines = (collected / data.ATTEMPTS_NAME).read_text().splitlines()
+    assert len(lines) == 8  # per task 3 successes + the failed attempt 1 (seeds 1 and 100001)
+    data.check_metadata(meta, image_size=IMG, n_cams=2)
+    with pytest.raises(UserError, match="image_size=8 but the config asks for 64"):
+        data.check_metadata(meta, image_size=64)
+
+
+def test_collect_resumes_without_redoing_episodes(tmp_path):
+    out = tmp_path / "demos"
+    run_collect(out)
+    stamps = {p.name: p.stat().st_mtime_ns for p in out.glob("*.npz")}
+    again = run_collect(out)
+    assert again["attempts_run"] == 0  # neither the episodes nor the logged failure are redone
+    assert {p.name: p.stat().st_mtime_ns for p in out.glob("*.npz")} == stamps
+    victim = sorted(out.glob("chip_*.npz"))[1]
+    ref = data.load_episode(victim)
+    victim.unlink()  # what a user does with a corrupted file
+    third = run_collect(out)
+    assert third["attempts_run"] == 1 and victim.is_file()
+    assert all(np.array_equal(ref[k], data.load_episode(victim)[k]) for k in data.ARRAY_KEYS)
+    more = run_collect(out, episodes=4)  # asking for more continues with the next attempts
+    assert more["attempts_run"] == 2 and len(data.read_metadata(out)["episodes"]) == 8
+
+
+class CrashingEnv(FakeEnv):
+    def reset(self, seed: int):
+        if seed == 2:
+            raise KeyboardInterrupt  # the user presses Ctrl-C during attempt 2 of peg
+        return super().reset(seed)
+
+
+def crashing_factory(task: str, condition: str, image_size: int):
+    env = CrashingEnv(task, condition, image_size)
+    return env, FakeExpert(env)
+
+
+def test_interrupted_collect_resumes_to_the_same_dataset(tmp_path, collected):
+    out = tmp_path / "demos"
+    with pytest.raises(KeyboardInterrupt):
+        run_collect(out, factory=crashing_factory)
+    with pytest.raises(UserError, match="did not finish"):
+        data.read_metadata(out)
+    with pytest.raises(UserError, match="seed=0"):
+        data.collect(["peg"], 3, out, seed=5, image_size=IMG, progress=False, env_factory=fake_factory)
+    run_collect(out)
+    a, b = data.read_metadata(out), data.read_metadata(collected)
+    assert a["episodes"] == b["episodes"]
+    assert all(episodes_equal(out / e["file"], collected / e["file"]) for e in a["episodes"])
+
+
+def test_collect_does_not_depend_on_workers(tmp_path, collected):
+    out = tmp_path / "two_workers"
+    run_collect(out, workers=2)
+    a, b = data.read_metadata(out), data.read_metadata(collected)
+    assert {k: v for k, v in a.items() if k != "folder"} == {k: v for k, v in b.items() if k != "folder"}
+    assert all(episodes_equal(out / e["file"], collected / e["file"]) for e in a["episodes"])
+
+
+def test_collect_gives_up_with_a_clear_message(tmp_path):
+    with pytest.raises(UserError, match="succeeded in only 0 of 6 attempts on task 'peg'"):
+        run_collect(tmp_path / "d", episodes=2, tasks=("peg",), factory=failing_factory)
+    with pytest.raises(UserError, match="unknown task 'nope'"):
+        run_collect(tmp_path / "e", tasks=("nope",))
+
+
+def test_read_metadata_missing_or_empty_folder(tmp_path):
+    with pytest.raises(UserError, match="does not exist"):
+        data.read_metadata(tmp_path / "absent")
+    with pytest.raises(UserError, match="holds no demonstrations"):
+        data.read_metadata(tmp_path)
+    (tmp_path / "meta.json").write_text("{not json")
+    with pytest.raises(UserError, match="corrupted"):
+        data.read_metadata(tmp_path)
+
+
+def test_split_is_by_episode_stratified_and_seeded(collected):
+    meta = data.read_metadata(collected)
+    tr, va = data.split_episodes(meta, val_fraction=0.34, seed=0)
+    assert (tr, va) == data.split_episodes(collected, val_fraction=0.34, seed=0)
+    assert len(va) == 2 and len(tr) == 4 and not set(tr) & set(va)
+    assert {f.name.split("_")[0] for f in va} == {"peg", "chip"}  # one per task
+    splits = {tuple(data.split_episodes(meta, 0.34, seed=s)[1]) for s in range(10)}
+    assert len(splits) > 1  # the seed matters
+    tr, va = data.split_episodes(meta, val_fraction=0.9, seed=0)
+    assert {f.name.split("_")[0] for f in tr} == {"peg", "chip"}  # at least one train episode a task
+
+
+# ---------------------------------------------------------------------------------------------
+# dataset, batches, sampler
+# ---------------------------------------------------------------------------------------------
+def identity_normalizer() -> data.Normalizer:
+    """Maps every value to itself (q01=-1, q99=1) without clipping, to read raw values out of batches."""
+    return data.Normalizer(-np.ones(7), np.ones(7), -np.ones(7), np.ones(7), clip=1e9)
+
+
+def test_dataset_windows_stay_inside_their_episode(tmp_path):
+    files = []
+    for e, T in enumerate((12, 4)):
+        ep = make_episode(T=T, seed=e)
+        t = np.arange(T, dtype=np.float32)
+        ep["state"][:] = (100 * e + t)[:, None]
+        ep["actions"][:] = (100 * e + t)[:, None]
+        ep["tactile"][:] = (100 * e + t)[:, None, None, None]
+        files.append(data.save_episode(tmp_path / f"peg_{e:06d}.npz", ep))
+    ds = data.EpisodeDataset(files, identity_normalizer(), horizon=20, history=10, offsets=(5, 10, 15, 20))
+    assert len(ds) == 16
+    b = ds.get_batch([0, 3, 11, 12, 15])  # start, near the start, end of episode 0, start / end of episode 1
+    tac = b["tactile"][:, :, 0, 0, 0].numpy()  # [B, K]
+    assert tac[0].tolist() == [0] * 10
+    assert tac[1].tolist() == [0, 0, 0, 0, 0, 0, 0, 1, 2, 3]
+    assert tac[2].tolist() == list(range(2, 12))
+    assert tac[3].tolist() == [100] * 10  # episode 1 does not see episode 0's frames
+    assert tac[4].tolist() == [100] * 7 + [101, 102, 103]
+    fut = b["tactile_future"][:, :, 0, 0, 0].numpy()  # [B, F]
+    assert fut.tolist() == [[5, 10, 11, 11], [8, 11, 11, 11], [11] * 4, [103] * 4, [103] * 4]
+    act = b["actions"][:, :, 0].numpy()  # [B, L]
+    assert act[2].tolist() == [11] * 20 and act[3].tolist() == [100, 101, 102, 103] + [103] * 16
+    assert b["actions_mask"].sum(1).tolist() == [12, 9, 1, 4, 1]
+    assert b["state"][:, 0].tolist() == [0, 3, 11, 100, 103]
+
+
+def test_get_batch_matches_items_and_a_naive_reference(collected):
+    meta = data.read_metadata(collected)
+    files = data.metadata_files(meta)
+    norm = data.Normalizer.from_episodes(files)
+    ds = data.EpisodeDataset(files, norm, horizon=6, history=3, offsets=(1, 3))
+    idx = np.random.default_rng(0).integers(0, len(ds), size=16)
+    batch = ds.get_batch(idx)
+    items = data.collate([ds[int(i)] for i in idx])
+    assert batch.keys() == items.keys()
+    for k in batch:
+        if isinstance(batch[k], list):
+            assert batch[k] == items[k]
+        else:
+            assert batch[k].dtype == items[k].dtype and torch.equal(batch[k], items[k]), k
+    assert batch["images"].shape == (16, 2, 3, IMG, IMG) and batch["images"].dtype == torch.uint8
+    assert batch["tactile"].shape == (16, 3, 2, 7, 4) and batch["tactile_future"].shape == (16, 2, 2, 7, 4)
+    assert batch["actions"].shape == (16, 6, 7) and batch["actions_mask"].dtype == torch.bool
+    # naive reference: plain loops over the episode files
+    eps = [data.load_episode(f) for f in files]
+    rows = [(e, t) for e, ep in enumerate(eps) for t in range(len(ep["state"]))]
+    for b, i in enumerate(idx):
+        e, t = rows[i]
+        ep, T = eps[e], len(eps[e]["state"])
+        assert np.array_equal(batch["images"][b].numpy(), ep["images"][t])
+        np.testing.assert_allclose(batch["state"][b].numpy(), norm.normalize_state(ep["state"][t]))
+        for k, s in enumerate(range(t - 2, t + 1)):
+            assert np.array_equal(batch["tactile"][b, k].numpy(), ep["tactile"][max(s, 0)])
+        for k, o in enumerate((1, 3)):
+            assert np.array_equal(batch["tactile_future"][b, k].numpy(), ep["tactile"][min(t + o, T - 1)])
+        for k in range(6):
+            np.testing.assert_allclose(batch["actions"][b, k].numpy(), norm.normalize_actions(ep["actions"][min(t + k, T - 1)]))
+            assert bool(batch["actions_mask"][b, k]) == (t + k < T)
+        assert batch["instruction"][b] == ep["instruction"] and batch["task"][b] == ep["task"]
+
+
+def test_cache_is_reused_and_rebuilt_when_files_change(tmp_path):
+    files = [data.save_episode(tmp_path / f"peg_{i:06d}.npz", make_episode(T=5, seed=i)) for i in range(2)]
+    norm = identity_normalizer()
+    ds = data.EpisodeDataset(files, norm)
+    first = ds.cache
+    assert data.EpisodeDataset(files, norm).cache == first
+    new = make_episode(T=9, seed=7)
+    data.save_episode(files[1], new)
+    os.utime(files[1], ns=(1, 1))  # a different mtime even on a coarse-clock filesystem
+    ds2 = data.EpisodeDataset(files, norm)
+    assert ds2.cache != first and not first.exists()  # stale cache pruned
+    assert len(ds2) == 14 and np.array_equal(ds2.get_batch([13])["images"][0].numpy(), new["images"][-1])
+    assert not [p for p in (tmp_path / data.CACHE_NAME).iterdir() if p.name.startswith(".")]
+    with pytest.raises(UserError, match="no episode files"):
+        data.EpisodeDataset([], norm)
+
+
+def test_batch_sampler_is_seeded_and_resumable():
+    s = data.BatchSampler(n=10, batch_size=3, seed=4)
+    assert len(s) == 3
+    it = s.iter_from(0)
+    batches = [next(it) for _ in range(7)]
+    assert all(len(b) == 3 for b in batches)
+    assert sorted(np.concatenate(batches[:3]).tolist()) == sorted(set(np.concatenate(batches[:3]).tolist()))
+    resumed = s.iter_from(4)
+    for b in batches[4:]:
+        assert np.array_equal(next(resumed), b)
+    other = data.BatchSampler(n=10, batch_size=3, seed=5).iter_from(0)
+    assert not all(np.array_equal(next(other), b) for b in batches[:3])
+    r0, r1 = (next(data.BatchSampler(10, 5, seed=4, rank=r, world_size=2).iter_from(0)) for r in (0, 1))
+    assert not set(r0.tolist()) & set(r1.tolist())
+
+
+def test_cli_collect_unknown_task_exits_2(capsys):
+    import cli
+
+    assert cli.main(["collect", "--tasks", "peg,bogus", "--episodes", "1", "--out", "unused"]) == 2
+    assert "unknown task 'bogus'" in capsys.readouterr().err
