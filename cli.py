@@ -20,6 +20,8 @@ import sys
 
 from common import UserError
 
+VARIANTS = ("foretac", "vla", "film", "gate", "concat", "cross", "cross_forecast")  # = foretac.VARIANTS, without importing torch for --help
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cli.py", description="ForeTac-VLA: tactile-vision-language-action policies.")
@@ -50,6 +52,51 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_collect)
 
+    p = sub.add_parser("train", help="train a variant on collected demonstrations",
+                       description="Train --variant on the episodes in --data; last.pt / best.pt / log.jsonl go to --out. "
+                                   "Works under `torchrun --nproc_per_node K cli.py train ...` (DDP).")
+    p.add_argument("--data", default="data/demos", help="folder written by `collect`")
+    p.add_argument("--variant", default=None, help="one of " + ", ".join(VARIANTS) + " (overrides model.variant)")
+    p.add_argument("--out", required=True, help="run folder for checkpoints and logs")
+    p.add_argument("--config", default="configs/default.yaml", help="YAML config")
+    p.add_argument("--steps", type=int, default=None, help="total optimizer steps (overrides train.steps)")
+    p.add_argument("--init", default=None, help="checkpoint to initialize from (overrides train.init); LoRA via model.lora_rank")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override, e.g. train.lr=1e-4")
+    p.add_argument("--resume", action="store_true", help="continue from --out/last.pt")
+    p.add_argument("--stop-at", type=int, default=None, help="stop (with a checkpoint) at this step, as an interruption would")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("eval", help="closed-loop success rates in sim (or on the real cell)",
+                       description="Roll out a checkpoint; prints a Table-I-like table, writes results.json and one "
+                                   "JSONL line per episode as it goes (a rerun resumes).")
+    p.add_argument("--ckpt", required=True, help="checkpoint written by `train`")
+    p.add_argument("--tasks", default="all", help="comma-separated tasks, or 'all'")
+    p.add_argument("--trials", type=int, default=20, help="trials per task (paper: 20)")
+    p.add_argument("--condition", default="normal", help="normal | low_light | clutter")
+    p.add_argument("--seed", type=int, default=None, help="first evaluation seed (default: eval.seed of the checkpoint)")
+    p.add_argument("--replan", type=int, default=None, help="query the policy every N steps (default: eval.replan)")
+    p.add_argument("--record", default=None, metavar="DIR", help="write one GIF per episode here")
+    p.add_argument("--out", default=None, help="results folder (default: beside the checkpoint, eval_<condition>)")
+    p.add_argument("--env", choices=("sim", "real"), default="sim")
+    p.add_argument("--robot", default="configs/robot.yaml", help="robot config for --env real")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("demo", help="collect -> train -> eval on a small built-in setting (the main job)",
+                       description="The whole pipeline on a small setting; prints the success table and where files went.")
+    p.add_argument("--out", default="runs/demo", help="folder for data, checkpoints and results")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("speed", help="throughput / latency / memory benchmark (prints JSON)")
+    p.add_argument("--config", default="configs/default.yaml")
+    p.add_argument("--out", default=None, help="also write the JSON here")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.set_defaults(func=cmd_speed)
+
 
 def cmd_collect(args: argparse.Namespace) -> int:
     import data
@@ -77,6 +124,82 @@ def cmd_collect(args: argparse.Namespace) -> int:
         print(f"{task:<8}{r['episodes']:>10}{r['attempts']:>10}{r['success_rate']:>9.0%}")
     print(f"{summary['successes_run']} new episodes in {summary['seconds']:.0f} s "
           f"({summary['episodes_per_s']:.2f} episodes/s) -> {summary['out']}")
+    return 0
+
+
+def _tasks(spec: str) -> list[str]:
+    import sim
+
+    tasks = list(sim.TASKS) if spec == "all" else [t.strip() for t in spec.split(",") if t.strip()]
+    bad = [t for t in tasks if t not in sim.TASKS]
+    if bad or not tasks:
+        raise UserError(f"unknown task '{bad[0] if bad else spec}'; choose from {', '.join(sim.TASKS)} or 'all'.")
+    return tasks
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import foretac
+    import pipeline
+
+    overrides = list(args.set)
+    if args.variant:
+        overrides.append(f"model.variant={args.variant}")
+    if args.steps is not None:
+        overrides.append(f"train.steps={args.steps}")
+    if args.init:
+        overrides.append(f"train.init={args.init}")
+    if args.device:
+        overrides.append(f"device={args.device}")
+    cfg = foretac.load_config(args.config, overrides)
+    s = pipeline.train(args.data, args.out, cfg, resume=args.resume, stop_at=args.stop_at, progress=not args.no_progress)
+    if int(__import__("os").environ.get("RANK", "0")) == 0:
+        print(f"trained {s['variant']} to step {s['step']}/{s['steps']} in {s['wall_s']} s "
+              f"({s['samples_per_s']} samples/s); checkpoint {s['last']}")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    import pathlib
+    import pipeline
+
+    out = args.out or str(pathlib.Path(args.ckpt).parent / f"eval_{args.condition}")
+    make_env = None
+    if args.env == "real":
+        import robot
+
+        rcfg = robot.load_robot_config(args.robot)
+        make_env = lambda task: robot.RealEnv(rcfg, task=task)  # noqa: E731
+    else:
+        import sim
+
+        if args.condition not in sim.CONDITIONS:
+            raise UserError(f"unknown condition '{args.condition}'; choose from {', '.join(sim.CONDITIONS)}.")
+    res = pipeline.evaluate(args.ckpt, _tasks(args.tasks), args.trials, out, condition=args.condition,
+                            seed=args.seed, record_dir=args.record, device=args.device, replan=args.replan,
+                            make_env=make_env, progress=not args.no_progress)
+    print(pipeline.format_table([res]))
+    print(f"results: {out}/results.json, episodes: {out}/episodes.jsonl")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    import pipeline
+
+    pipeline.demo(args.out, device=args.device)
+    return 0
+
+
+def cmd_speed(args: argparse.Namespace) -> int:
+    import json
+    import pipeline
+
+    res = pipeline.speed(args.config, device=args.device)
+    text = json.dumps(res, indent=2)
+    print(text)
+    if args.out:
+        from common import atomic_write_text
+
+        atomic_write_text(args.out, text)
     return 0
 
 

@@ -700,6 +700,10 @@ class ForeTacVLA(nn.Module):
         metrics["gt_future"] = float(use_gt)
         return loss, metrics
 
+    def forward(self, batch: dict, progress: float, generator: torch.Generator | None = None):
+        """The training loss; exists so DistributedDataParallel can wrap the model (it calls forward)."""
+        return self.loss(batch, progress, generator)
+
     # ---- inference doors ------------------------------------------------------------------------
     @torch.no_grad()
     def sample_actions(self, obs: dict, generator: torch.Generator | None = None) -> torch.Tensor:

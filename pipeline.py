@@ -1,0 +1,469 @@
+"""Training and closed-loop evaluation of ForeTac-VLA policies: what `cli.py train`, `eval`, `demo` and
+`speed` run. The model is in foretac.py, the data in data.py, the simulator in sim.py.
+
+- `train(...)`: AdamW, linear warmup + cosine decay, gradient clipping, the curriculum switch at
+  `model.curriculum_switch` of the steps (the model reads `progress = step / steps`), JSONL log,
+  validation loss + forecast MAE, atomic checkpoints (`last.pt`, `best.pt`), exact resume, NaN stop,
+  and DistributedDataParallel when launched by torchrun (gloo on CPU, nccl on GPU).
+- `Policy`: wraps a checkpoint for rollouts: keeps the K-frame tactile history, normalizes the state,
+  queries the model every `replan` steps and executes its chunk in between.
+- `evaluate(...)`: closed-loop rollouts in sim.py (or the real cell), a Table-I-like success table with
+  95 % Wilson intervals, one JSONL line per episode as it goes (resumable), forecast MAE on the
+  rollouts, optional GIFs.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections import deque
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+import torch
+
+import data
+import foretac
+from common import UserError, atomic_write_text, to_dict
+from foretac import Config, ForeTacVLA
+
+
+# =============================================================================================
+# training
+# =============================================================================================
+def lr_at(step: int, cfg: foretac.TrainConfig) -> float:
+    """Linear warmup over `warmup_steps`, then cosine decay from lr to min_lr_ratio·lr at `steps`."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    frac = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+    return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, frac))))
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+
+
+class _Dist:
+    """torchrun's environment -> rank / world size; a single process otherwise."""
+
+    def __init__(self, device: torch.device):
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.enabled = self.world > 1
+        if self.enabled and not torch.distributed.is_initialized():
+            backend = "nccl" if device.type == "cuda" else "gloo"
+            torch.distributed.init_process_group(backend)
+        self.main = self.rank == 0
+
+    def mean(self, x: float) -> float:
+        if not self.enabled:
+            return x
+        t = torch.tensor([x], dtype=torch.float64)
+        torch.distributed.all_reduce(t)
+        return float(t) / self.world
+
+    def barrier(self) -> None:
+        if self.enabled:
+            torch.distributed.barrier()
+
+    def close(self) -> None:
+        if self.enabled and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+
+
+@torch.no_grad()
+def validate(model: ForeTacVLA, ds: data.EpisodeDataset, cfg: Config, device: torch.device, progress: float) -> dict:
+    """Validation loss and forecast MAE on fixed batches (the same rows and noise every time)."""
+    model.eval()
+    rng = np.random.default_rng(12345)
+    g = torch.Generator(device=device).manual_seed(12345)
+    sums: dict[str, float] = {}
+    n = min(cfg.train.val_batches, max(1, len(ds) // cfg.train.batch_size))
+    for _ in range(n):
+        idx = rng.choice(len(ds), size=min(cfg.train.batch_size, len(ds)), replace=False)
+        _, m = model.loss(to_device(ds.get_batch(idx), device), progress, generator=g)
+        for k, v in m.items():
+            sums[k] = sums.get(k, 0.0) + v / n
+    model.train()
+    return {f"val_{k}": v for k, v in sums.items() if k in ("loss", "action_loss", "forecast_loss", "forecast_mae")}
+
+
+def _trainable(model: ForeTacVLA) -> list[torch.nn.Parameter]:
+    return [p for p in model.parameters() if p.requires_grad]
+
+
+def _make_optimizer(model: ForeTacVLA, cfg: foretac.TrainConfig) -> torch.optim.Optimizer:
+    decay = [p for p in _trainable(model) if p.dim() >= 2]
+    no_decay = [p for p in _trainable(model) if p.dim() < 2]  # norms, biases, embeddings' offsets
+    return torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                              {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr, betas=(0.9, 0.95))
+
+
+def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool = False, stop_at: int | None = None,
+          progress: bool = True) -> dict:
+    """Train `cfg.model.variant` on the episodes in `data_dir`; checkpoints and logs go to `out_dir`.
+
+    `stop_at` ends the run early at that step (with a checkpoint), as an interruption would; `resume`
+    continues from `out_dir/last.pt` and gives the same weights as an uninterrupted run on CPU.
+    -> summary dict (final step, losses, wall time, paths).
+    """
+    from tqdm import tqdm
+
+    device = foretac.resolve_device(cfg.device)
+    dist = _Dist(device)
+    if dist.enabled and device.type == "cuda":
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.cuda.set_device(device)
+    out = Path(out_dir)
+    last_path = out / "last.pt"
+    log_path = out / "log.jsonl"
+    tc = cfg.train
+
+    meta = data.read_metadata(data_dir)
+    data.check_metadata(meta, image_size=cfg.model.image_size)
+    train_files, val_files = data.split_episodes(meta, tc.val_fraction, tc.seed)
+
+    ck = None
+    if resume:
+        if not last_path.is_file():
+            raise UserError(f"--resume was given but '{last_path}' does not exist; drop --resume to start a new run.")
+        ck = foretac.read_checkpoint(last_path)
+        old = foretac.from_dict(Config, ck["config"])
+        diff = foretac.config_diff(old, cfg, ("model", "train"))
+        if diff:
+            raise UserError(f"cannot resume '{last_path}': its config differs in {', '.join(diff)}; "
+                            f"use the same config and --set values, or a new --out folder.")
+        normalizer = data.Normalizer.from_state_dict(ck["normalizer"])
+    else:
+        if last_path.exists():
+            raise UserError(f"'{out}' already holds a run; pass --resume to continue it or choose a new --out folder.")
+        normalizer = data.Normalizer.from_episodes(train_files)
+
+    m = cfg.model
+    train_ds = data.EpisodeDataset(train_files, normalizer, m.horizon, m.tactile_history, m.forecast_offsets)
+    val_ds = data.EpisodeDataset(val_files, normalizer, m.horizon, m.tactile_history, m.forecast_offsets) if val_files else None
+
+    torch.manual_seed(tc.seed)  # parameter initialization
+    model = ForeTacVLA(cfg)
+    if tc.init and ck is None:
+        init = foretac.read_checkpoint(tc.init)
+        loaded, fresh = model.load_init(init["model"])
+        if dist.main:
+            print(f"initialized {len(loaded)} tensors from {tc.init}; {len(fresh)} start fresh (new modules, LoRA adapters)")
+    model.to(device)
+    opt = _make_optimizer(model, tc)
+    gen = torch.Generator(device=device).manual_seed(tc.seed * 1000 + dist.rank)  # flow time + noise draws
+    step, best = 0, float("inf")
+    if ck is not None:
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        gen.set_state(ck["extra"]["generator"])
+        step, best = ck["step"], ck["extra"].get("best_val", float("inf"))
+    ddp = torch.nn.parallel.DistributedDataParallel(model) if dist.enabled else model
+    norm_state = normalizer.state_dict()
+
+    def save(path: Path, at: int) -> None:
+        extra = {"generator": gen.get_state(), "best_val": best, "variant": m.variant,
+                 "train_files": [str(f) for f in train_files], "val_files": [str(f) for f in val_files]}
+        foretac.save_checkpoint(path, model, cfg, norm_state, at, opt.state_dict(), extra)
+
+    sampler = data.BatchSampler(len(train_ds), tc.batch_size, tc.seed, dist.rank, dist.world)
+    batches = sampler.iter_from(step)
+    end = min(tc.steps, stop_at) if stop_at is not None else tc.steps
+    t_start, samples, last_metrics, val = time.perf_counter(), 0, {}, {}
+    bar = tqdm(total=end, initial=step, desc=f"train {m.variant}", unit="step", disable=not (progress and dist.main))
+    model.train()
+    try:
+        while step < end:
+            frac = step / tc.steps
+            for group in opt.param_groups:
+                group["lr"] = lr_at(step, tc)
+            t0 = time.perf_counter()
+            batch = to_device(train_ds.get_batch(next(batches)), device)
+            t_data = time.perf_counter() - t0
+            loss, metrics = ddp(batch, frac, gen)  # == model.loss(...); through DDP when distributed
+            if not torch.isfinite(loss):
+                raise UserError(f"the loss became {loss.item()} at step {step}; the last good checkpoint "
+                                f"'{last_path}' is kept; lower train.lr or check the data.")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            gnorm = torch.nn.utils.clip_grad_norm_(_trainable(model), tc.grad_clip)
+            opt.step()
+            step += 1
+            samples += len(batch["instruction"]) * dist.world
+            dt = time.perf_counter() - t_start
+            last_metrics = {**metrics, "grad_norm": float(gnorm), "lr": lr_at(step - 1, tc), "data_s": t_data}
+            if step % tc.log_every == 0 or step == end:
+                rec = {"step": step, **{k: round(v, 6) for k, v in last_metrics.items()},
+                       "samples_per_s": round(samples / dt, 1), "wall_s": round(dt, 1)}
+                if dist.main:
+                    _append_jsonl(log_path, rec)
+                bar.set_postfix(loss=f"{metrics['loss']:.3f}", act=f"{metrics['action_loss']:.3f}",
+                                fc=f"{metrics['forecast_loss']:.4f}", sps=f"{samples / dt:.0f}")
+            if val_ds is not None and (step % tc.val_every == 0 or step == end):
+                val = {k: dist.mean(v) for k, v in validate(model, val_ds, cfg, device, step / tc.steps).items()}
+                if dist.main:
+                    _append_jsonl(log_path, {"step": step, **{k: round(v, 6) for k, v in val.items()}})
+                    if val["val_loss"] < best:
+                        best = val["val_loss"]
+                        save(out / "best.pt", step)
+            if dist.main and (step % tc.ckpt_every == 0 or step == end):
+                save(last_path, step)
+            bar.update(1)
+    except KeyboardInterrupt:
+        if dist.main and step > 0:
+            save(last_path, step)
+            print(f"\ninterrupted at step {step}; saved {last_path}; rerun with --resume to continue.")
+        raise
+    finally:
+        bar.close()
+        train_ds.close()
+        if val_ds is not None:
+            val_ds.close()
+    dist.barrier()
+    wall = time.perf_counter() - t_start
+    summary = {"variant": m.variant, "step": step, "steps": tc.steps, "wall_s": round(wall, 1),
+               "samples_per_s": round(samples / max(wall, 1e-9), 1), "train_episodes": len(train_files),
+               "val_episodes": len(val_files), **{k: round(v, 6) for k, v in last_metrics.items()},
+               **{k: round(v, 6) for k, v in val.items()}, "last": str(last_path),
+               "best": str(out / "best.pt") if (out / "best.pt").exists() else None}
+    if dist.main:
+        atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+    dist.close()
+    return summary
+
+
+def _append_jsonl(path: Path, record: dict) -> None:
+    """Append one JSON line and flush it to disk (a crash loses at most the line being written)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+# =============================================================================================
+# rollouts
+# =============================================================================================
+class Policy:
+    """A trained checkpoint as a controller: `reset()` between episodes, `act(obs) -> action [A]`.
+
+    Keeps the last K tactile frames (the first frame repeated before there are K, as in training),
+    normalizes the state with the checkpoint's statistics, queries the model every `replan` steps
+    and executes the first `replan` actions of each chunk. With a forecaster it also keeps the
+    forecasts it made, for the forecast MAE.
+    """
+
+    def __init__(self, model: ForeTacVLA, normalizer: data.Normalizer, replan: int, device: torch.device, seed: int = 0):
+        self.model, self.normalizer, self.replan, self.device = model.eval(), normalizer, replan, device
+        self.gen = torch.Generator(device=device)
+        self.seed = seed
+        self.reset()
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: torch.device, replan: int | None = None) -> "Policy":
+        model, cfg, ck = foretac.load_checkpoint(path, device)
+        return cls(model, data.Normalizer.from_state_dict(ck["normalizer"]), replan or cfg.eval.replan, device)
+
+    def reset(self, seed: int | None = None) -> None:
+        self.history: deque = deque(maxlen=self.model.cfg.tactile_history)
+        self.chunk: np.ndarray | None = None
+        self.i = 0
+        self.forecasts: list[tuple[int, np.ndarray]] = []  # (step, T̂ [O, F, 7, 4])
+        self.t = 0
+        self.gen.manual_seed(self.seed if seed is None else seed)
+
+    def _batch(self, obs: dict) -> dict:
+        K = self.model.cfg.tactile_history
+        tac = np.asarray(obs["tactile"], np.float32)  # [F, 7, 4]
+        if not self.history:
+            self.history.extend([tac] * K)
+        else:
+            self.history.append(tac)
+        state = self.normalizer.normalize_state(np.asarray(obs["state"], np.float32))  # [S]
+        b = {"images": torch.from_numpy(np.ascontiguousarray(obs["images"]))[None],  # [1, V, C, H, W]
+             "instruction": [obs["instruction"]],
+             "state": torch.from_numpy(np.asarray(state, np.float32))[None],  # [1, S]
+             "tactile": torch.from_numpy(np.stack(self.history))[None]}  # [1, K, F, 7, 4]
+        return to_device(b, self.device)
+
+    def act(self, obs: dict) -> np.ndarray:
+        batch = self._batch(obs)  # updates the tactile history at every step
+        if self.chunk is None or self.i >= self.replan:
+            with torch.inference_mode():
+                a = self.model.sample_actions(batch, generator=self.gen)[0]  # [H, A] normalized
+                if self.model.cfg.uses_forecast:
+                    self.forecasts.append((self.t, self.model.forecast(batch)[0].cpu().numpy()))
+            self.chunk = self.normalizer.unnormalize_actions(a.cpu().numpy())  # [H, A] raw
+            self.i = 0
+        action = self.chunk[min(self.i, len(self.chunk) - 1)]
+        self.i += 1
+        self.t += 1
+        return np.asarray(action, np.float64)
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a success rate k/n."""
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    den = 1 + z * z / n
+    mid = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, mid - half), min(1.0, mid + half)
+
+
+def eval_seed(base: int, task_index: int, trial: int) -> int:
+    """Evaluation seeds: `base` (default 1,000,000) + 10,000·task + trial, far above collection seeds."""
+    return base + 10_000 * task_index + trial
+
+
+def forecast_errors(forecasts: list[tuple[int, np.ndarray]], tactile: np.ndarray, offsets: Sequence[int]) -> np.ndarray:
+    """|T̂_{t+o} − T_{t+o}| averaged over taxels, for each forecast whose targets all lie inside the
+    episode -> [n, O] (empty when none does). `tactile` is the episode's [T, F, 7, 4]."""
+    T = len(tactile)
+    rows = [np.abs(pred - tactile[[t + o for o in offsets]]).mean(axis=(1, 2, 3))
+            for t, pred in forecasts if t + max(offsets) < T]
+    return np.asarray(rows).reshape(-1, len(offsets))
+
+
+def rollout(env: Any, policy: Policy, seed: int, record: bool = False) -> dict:
+    """One closed-loop episode -> {success, steps, info, tactile [T, F, 7, 4], frames (when record)}."""
+    obs, info = env.reset(seed=seed)
+    policy.reset(seed)
+    tactile, frames = [np.asarray(obs["tactile"], np.float32)], []
+    if record:
+        frames.append((obs["images"], obs["tactile"]))
+    steps, terminated, truncated = 0, False, False
+    while not (terminated or truncated):
+        obs, _, terminated, truncated, info = env.step(policy.act(obs))
+        tactile.append(np.asarray(obs["tactile"], np.float32))
+        if record:
+            frames.append((obs["images"], obs["tactile"]))
+        steps += 1
+    return {"success": bool(info.get("success", False)), "steps": steps, "info": info,
+            "tactile": np.stack(tactile), "frames": frames}
+
+
+def write_gif(path: Path, frames: list, fps: int = 20, every: int = 3) -> None:
+    """External and wrist views beside both pads' pressure maps, one frame every `every` steps."""
+    from PIL import Image  # matplotlib depends on pillow, so it is always there
+
+    def taxels(p: np.ndarray, h: int) -> np.ndarray:  # [7, 4] in [0, 1] -> [h, h·4/7, 3] heat map
+        rgb = np.stack([p, 0.3 * p, 1 - p], -1).clip(0, 1)  # blue (none) -> red (full scale)
+        img = (rgb * 255).astype(np.uint8)
+        return np.asarray(Image.fromarray(img).resize((max(1, h * 4 // 7), h), Image.NEAREST))
+
+    pics = []
+    for images, tac in frames[::every]:
+        h = images.shape[-2]
+        views = [np.transpose(v, (1, 2, 0)) for v in images]  # V × [H, W, 3]
+        pads = [taxels(np.asarray(tac[k]), h) for k in range(len(tac))]
+        pics.append(Image.fromarray(np.concatenate(views + pads, axis=1)))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    pics[0].save(tmp, format="GIF", save_all=True, append_images=pics[1:], duration=int(1000 / fps), loop=0)
+    os.replace(tmp, path)
+
+
+def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str | Path, condition: str = "normal",
+             seed: int | None = None, record_dir: str | Path | None = None, device: str = "auto",
+             replan: int | None = None, make_env: Callable | None = None, progress: bool = True) -> dict:
+    """Closed-loop success of a checkpoint on `tasks` × `trials`; results appended as they come.
+
+    `out_dir/episodes.jsonl` gets one line per finished episode; a rerun with the same arguments
+    skips the episodes already there, so a crash loses at most the running one. Writes
+    `out_dir/results.json` and returns the same dict.
+    """
+    import sim
+    from tqdm import tqdm
+
+    dev = foretac.resolve_device(device)
+    policy = Policy.from_checkpoint(ckpt, dev, replan)
+    cfg = foretac.from_dict(Config, foretac.read_checkpoint(ckpt)["config"])
+    base = cfg.eval.seed if seed is None else seed
+    out = Path(out_dir)
+    log = out / "episodes.jsonl"
+    done = {}
+    if log.exists():
+        for line in log.read_text().splitlines():
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut by a crash: that episode runs again
+            if r.get("ckpt") == str(ckpt) and r.get("condition") == condition:
+                done[(r["task"], r["seed"])] = r
+    offsets = cfg.model.forecast_offsets
+    rows, errs = [], []
+    total = len(tasks) * trials
+    bar = tqdm(total=total, desc=f"eval {cfg.model.variant}", unit="ep", disable=not progress)
+    for ti, task in enumerate(tasks):
+        env = None
+        for trial in range(trials):
+            s = eval_seed(base, sim.TASKS.index(task) if task in sim.TASKS else ti, trial)
+            if (task, s) in done:
+                rows.append(done[(task, s)])
+                bar.update(1)
+                continue
+            if env is None:
+                env = make_env(task) if make_env else sim.Env(task, condition=condition, image_size=cfg.model.image_size)
+            t0 = time.perf_counter()
+            r = rollout(env, policy, s, record=record_dir is not None)
+            e = forecast_errors(policy.forecasts, r["tactile"], offsets) if cfg.model.uses_forecast else np.zeros((0, 4))
+            rec = {"ckpt": str(ckpt), "variant": cfg.model.variant, "task": task, "condition": condition, "seed": s,
+                   "success": r["success"], "steps": r["steps"], "wall_s": round(time.perf_counter() - t0, 2),
+                   "forecast_mae": e.mean(0).tolist() if len(e) else None, "forecast_n": int(len(e)),
+                   "info": {k: v for k, v in r["info"].items() if isinstance(v, (bool, int, float, str))}}
+            _append_jsonl(log, rec)
+            rows.append(rec)
+            if record_dir is not None:
+                write_gif(Path(record_dir) / f"{task}_{s}_{'ok' if r['success'] else 'fail'}.gif", r["frames"])
+            bar.update(1)
+            bar.set_postfix(success=f"{sum(x['success'] for x in rows)}/{len(rows)}")
+        if env is not None:
+            env.close()
+    bar.close()
+    results = summarize(rows, tasks, cfg.model.variant, condition, str(ckpt))
+    atomic_write_text(out / "results.json", json.dumps(results, indent=2))
+    return results
+
+
+def summarize(rows: list[dict], tasks: Sequence[str], variant: str, condition: str, ckpt: str) -> dict:
+    """Per-task successes, average, Wilson intervals, forecast MAE (per horizon and overall)."""
+    per_task = {}
+    for task in tasks:
+        rs = [r for r in rows if r["task"] == task]
+        k = sum(r["success"] for r in rs)
+        lo, hi = wilson(k, len(rs))
+        per_task[task] = {"successes": k, "trials": len(rs), "rate": k / max(1, len(rs)), "ci95": [round(lo, 4), round(hi, 4)]}
+    k = sum(v["successes"] for v in per_task.values())
+    n = sum(v["trials"] for v in per_task.values())
+    lo, hi = wilson(k, n)
+    res = {"variant": variant, "condition": condition, "ckpt": ckpt, "tasks": per_task,
+           "average": {"successes": k, "trials": n, "rate": k / max(1, n), "ci95": [round(lo, 4), round(hi, 4)]}}
+    fm = [(r["forecast_mae"], r["forecast_n"]) for r in rows if r.get("forecast_mae")]
+    if fm:
+        w = np.array([n for _, n in fm], np.float64)
+        per_h = (np.array([m for m, _ in fm]) * w[:, None]).sum(0) / w.sum()
+        res["forecast_mae"] = {"mean": float(per_h.mean()), "per_horizon": per_h.tolist(), "forecasts": int(w.sum())}
+    return res
+
+
+def format_table(results: Sequence[dict]) -> str:
+    """A Table-I-like text table: successes/trials per task and the average with its 95 % interval."""
+    tasks = list(results[0]["tasks"])
+    head = f"{'variant':<16}{'condition':<11}" + "".join(f"{t:>10}" for t in tasks) + f"{'average':>10}  95% CI"
+    lines = [head, "-" * len(head)]
+    for r in results:
+        cells = "".join(f"{r['tasks'][t]['successes']:>7}/{r['tasks'][t]['trials']:<2}" for t in tasks)
+        a = r["average"]
+        lines.append(f"{r['variant']:<16}{r['condition']:<11}{cells}{100 * a['rate']:>9.1f}%  "
+                     f"[{100 * a['ci95'][0]:.1f}, {100 * a['ci95'][1]:.1f}]")
+        if "forecast_mae" in r:
+            f = r["forecast_mae"]
+            lines.append(f"{'':<27}forecast MAE {f['mean']:.2e} (per horizon "
+                         + ", ".join(f"{x:.2e}" for x in f["per_horizon"]) + f"; {f['forecasts']} forecasts)")
+    return "\n".join(lines)

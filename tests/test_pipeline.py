@@ -1,0 +1,248 @@
+"""Tests of training, checkpoints, resume, DDP and the rollout helpers in pipeline.py, on synthetic
+episodes in the real file format (tests/fakes.py), so they do not need the simulator.
+
+Run: python -m pytest -q tests/test_pipeline.py
+"""
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+import cli  # noqa: E402
+import data  # noqa: E402
+import fakes  # noqa: E402
+import foretac  # noqa: E402
+import pipeline  # noqa: E402
+from common import UserError  # noqa: E402
+
+SMOKE = ROOT / "configs" / "smoke.yaml"
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    return fakes.make_dataset(tmp_path_factory.mktemp("data") / "demos", episodes_per_task=3, steps=30)
+
+
+def smoke_cfg(*overrides: str) -> foretac.Config:
+    return foretac.load_config(SMOKE, ["train.val_fraction=0.34", *overrides])
+
+
+def weights(path: Path) -> dict:
+    return foretac.read_checkpoint(path)["model"]
+
+
+def test_lr_schedule_warmup_then_cosine():
+    tc = foretac.TrainConfig(steps=100, warmup_steps=10, lr=1.0, min_lr_ratio=0.1)
+    lrs = [pipeline.lr_at(s, tc) for s in range(100)]
+    assert lrs[0] == pytest.approx(0.1) and lrs[9] == pytest.approx(1.0)
+    assert all(a >= b for a, b in zip(lrs[10:], lrs[11:]))
+    assert pipeline.lr_at(100, tc) == pytest.approx(0.1)
+
+
+def test_train_writes_checkpoints_logs_and_learns(dataset, tmp_path):
+    out = tmp_path / "run"
+    s = pipeline.train(dataset, out, smoke_cfg("train.steps=60", "train.lr=3e-3", "train.val_every=30"), progress=False)
+    assert s["step"] == 60 and (out / "last.pt").is_file() and (out / "best.pt").is_file()
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    train_rows = [r for r in log if "loss" in r]
+    assert train_rows[-1]["loss"] < 0.7 * train_rows[0]["loss"]
+    assert any("val_forecast_mae" in r for r in log)
+    ck = foretac.read_checkpoint(out / "last.pt")
+    assert ck["step"] == 60 and ck["config"]["model"]["variant"] == "foretac"
+    norm = data.Normalizer.from_state_dict(ck["normalizer"])
+    assert norm.state_dim == 7
+    # the validation split travels with the checkpoint and does not overlap training
+    assert not set(ck["extra"]["train_files"]) & set(ck["extra"]["val_files"]) and ck["extra"]["val_files"]
+    # a second run into the same folder without --resume is refused and changes nothing
+    before = (out / "last.pt").read_bytes()
+    with pytest.raises(UserError, match="already holds a run"):
+        pipeline.train(dataset, out, smoke_cfg("train.steps=60"), progress=False)
+    assert (out / "last.pt").read_bytes() == before
+
+
+def test_resume_gives_the_same_weights(dataset, tmp_path):
+    cfg = smoke_cfg("train.steps=16", "train.ckpt_every=4", "train.val_every=8")
+    pipeline.train(dataset, tmp_path / "a", cfg, progress=False)
+    pipeline.train(dataset, tmp_path / "b", cfg, stop_at=8, progress=False)
+    assert foretac.read_checkpoint(tmp_path / "b" / "last.pt")["step"] == 8
+    pipeline.train(dataset, tmp_path / "b", cfg, resume=True, progress=False)
+    wa, wb = weights(tmp_path / "a" / "last.pt"), weights(tmp_path / "b" / "last.pt")
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    # and a run that differs changes them (the comparison can fail)
+    pipeline.train(dataset, tmp_path / "c", smoke_cfg("train.steps=16", "train.seed=1"), progress=False)
+    wc = weights(tmp_path / "c" / "last.pt")
+    assert not all(torch.equal(wa[k], wc[k]) for k in wa)
+
+
+def test_resume_refuses_a_different_config(dataset, tmp_path):
+    pipeline.train(dataset, tmp_path / "r", smoke_cfg("train.steps=4"), progress=False)
+    with pytest.raises(UserError, match="model.variant"):
+        pipeline.train(dataset, tmp_path / "r", smoke_cfg("train.steps=4", "model.variant=vla"), resume=True, progress=False)
+    with pytest.raises(UserError, match="does not exist"):
+        pipeline.train(dataset, tmp_path / "none", smoke_cfg(), resume=True, progress=False)
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(dataset, tmp_path, monkeypatch):
+    cfg = smoke_cfg("train.steps=12", "train.ckpt_every=4")
+    real = foretac.ForeTacVLA.loss
+    calls = {"n": 0}
+
+    def poisoned(self, batch, progress, generator=None):
+        calls["n"] += 1
+        loss, m = real(self, batch, progress, generator)
+        return (loss * float("nan"), m) if calls["n"] == 7 else (loss, m)
+
+    monkeypatch.setattr(foretac.ForeTacVLA, "loss", poisoned)
+    with pytest.raises(UserError, match="nan at step 6"):
+        pipeline.train(dataset, tmp_path / "n", cfg, progress=False)
+    ck = foretac.read_checkpoint(tmp_path / "n" / "last.pt")
+    assert ck["step"] == 4 and all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point())
+
+
+def test_lora_init_from_checkpoint(dataset, tmp_path):
+    pipeline.train(dataset, tmp_path / "base", smoke_cfg("train.steps=4", "model.variant=vla"), progress=False)
+    cfg = smoke_cfg("train.steps=4", f"train.init={tmp_path / 'base' / 'last.pt'}", "model.lora_rank=2")
+    pipeline.train(dataset, tmp_path / "lora", cfg, progress=False)
+    base, tuned = weights(tmp_path / "base" / "last.pt"), weights(tmp_path / "lora" / "last.pt")
+    frozen = [k for k in base if k.startswith("backbone.")]
+    assert frozen and all(torch.equal(base[k], tuned[k]) for k in frozen)
+    assert any(k.endswith("lora_B") and tuned[k].abs().sum() > 0 for k in tuned)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ddp_two_cpu_processes(dataset, tmp_path):
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MASTER_ADDR": "127.0.0.1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+           "--master_port", str(_free_port()), str(ROOT / "cli.py"), "train", "--data", str(dataset), "--out", str(out),
+           "--config", str(SMOKE), "--steps", "6", "--device", "cpu", "--no-progress"]
+    r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.count("trained foretac to step 6/6") == 1  # rank 0 reports, rank 1 stays quiet
+    ck = foretac.read_checkpoint(out / "last.pt")
+    assert ck["step"] == 6
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines() if "samples_per_s" in line]
+    # two ranks of batch 4 each: 8 samples per step
+    assert log[-1]["samples_per_s"] > 0
+    model, _, _ = foretac.load_checkpoint(out / "last.pt")
+    assert model.cfg.variant == "foretac"
+
+
+# ---------------------------------------------------------------------------------------------
+# rollout helpers
+# ---------------------------------------------------------------------------------------------
+def test_wilson_interval_known_values():
+    lo, hi = pipeline.wilson(19, 20)
+    assert lo == pytest.approx(0.7639, abs=1e-3) and hi == pytest.approx(0.9911, abs=1e-3)
+    assert pipeline.wilson(0, 20)[0] == 0.0 and pipeline.wilson(20, 20)[1] == 1.0
+
+
+def test_forecast_errors_compare_against_the_right_future_frames():
+    T = 40
+    tactile = np.zeros((T, 2, 7, 4), np.float32)
+    tactile += np.arange(T, dtype=np.float32)[:, None, None, None] / 100  # frame t holds t/100
+    offsets = (5, 10, 15, 20)
+    exact = np.stack([tactile[3 + o] for o in offsets])
+    off_by = exact + 0.01
+    errs = pipeline.forecast_errors([(3, exact), (4, off_by), (25, exact)], tactile, offsets)
+    assert errs.shape == (2, 4)  # t=25 has targets past the end
+    assert np.allclose(errs[0], 0) and np.allclose(errs[1], 0.0, atol=1e-6)  # t=4 truth is t=3 truth + 0.01
+    errs = pipeline.forecast_errors([(3, off_by)], tactile, offsets)
+    assert np.allclose(errs, 0.01, atol=1e-6)
+
+
+class _LineEnv:
+    """A tiny env with sim.Env's interface: 30 steps, success when the first joint target passes 50 (never, here)."""
+
+    def __init__(self, image_size: int = 32):
+        self.size, self.max_steps = image_size, 30
+
+    def _obs(self):
+        return {"images": np.zeros((2, 3, self.size, self.size), np.uint8), "state": self.q.astype(np.float32),
+                "tactile": np.full((2, 7, 4), 0.1 * self.t / 30, np.float32), "instruction": "do the peg task"}
+
+    def reset(self, seed=None):
+        self.q, self.t = np.zeros(7), 0
+        return self._obs(), {}
+
+    def step(self, action):
+        self.q, self.t = np.asarray(action, float), self.t + 1
+        success = bool(self.q[0] > 50.0)
+        return self._obs(), float(success), success, self.t >= self.max_steps, {"success": success}
+
+    def close(self):
+        pass
+
+
+def test_policy_and_evaluate_resume(dataset, tmp_path):
+    pipeline.train(dataset, tmp_path / "p", smoke_cfg("train.steps=4"), progress=False)
+    ck = tmp_path / "p" / "last.pt"
+    policy = pipeline.Policy.from_checkpoint(ck, torch.device("cpu"), replan=3)
+    env = _LineEnv()
+    obs, _ = env.reset()
+    acts = [policy.act(obs) for _ in range(7)]
+    assert len(policy.forecasts) == 3 and all(a.shape == (7,) for a in acts)  # queried at steps 0, 3, 6
+    assert len(policy.history) == 10 and all(np.array_equal(h, obs["tactile"]) for h in policy.history)
+    out = tmp_path / "ev"
+    res = pipeline.evaluate(ck, ["peg", "chip"], 2, out, make_env=lambda task: _LineEnv(), progress=False, replan=5)
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 4 and res["average"]["trials"] == 4
+    assert json.loads((out / "results.json").read_text()) == res
+    assert "forecast_mae" in res and len(res["forecast_mae"]["per_horizon"]) == 4
+    # a rerun resumes: nothing is rolled out again
+    res2 = pipeline.evaluate(ck, ["peg", "chip"], 2, out, make_env=lambda task: 1 / 0, progress=False, replan=5)
+    assert res2 == res and len((out / "episodes.jsonl").read_text().splitlines()) == 4
+    table = pipeline.format_table([res])
+    assert "peg" in table and "forecast MAE" in table
+
+
+def test_eval_seeds_never_overlap_collection_seeds():
+    top_collect = data.attempt_seed(0, "wipe", data.ATTEMPTS_PER_TASK - 1)
+    assert pipeline.eval_seed(foretac.EvalConfig().seed, 0, 0) > top_collect
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI errors: one sentence, exit 2, nothing written
+# ---------------------------------------------------------------------------------------------
+def test_cli_user_errors_exit_2(dataset, tmp_path, capsys):
+    assert cli.main(["train", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "o"), "--config", str(SMOKE)]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert cli.main(["train", "--data", str(dataset), "--out", str(tmp_path / "o"), "--config", str(SMOKE),
+                     "--set", "model.widht=3"]) == 2
+    err = capsys.readouterr().err
+    assert "model.widht" in err and err.count("\n") == 1
+    assert cli.main(["eval", "--ckpt", str(tmp_path / "none.pt")]) == 2
+    assert cli.main(["eval", "--ckpt", str(tmp_path / "none.pt"), "--tasks", "juggle"]) == 2
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_corrupted_episode_is_named(dataset, tmp_path, capsys):
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(dataset, broken, ignore=shutil.ignore_patterns(".cache"))
+    victim = sorted(broken.glob("*.npz"))[1]
+    victim.write_bytes(victim.read_bytes()[: 200])
+    assert cli.main(["train", "--data", str(broken), "--out", str(tmp_path / "o"), "--config", str(SMOKE)]) == 2
+    assert victim.name in capsys.readouterr().err
+    assert not (tmp_path / "o" / "last.pt").exists()
+
+
+def test_cli_variants_list_matches_model():
+    assert cli.VARIANTS == foretac.VARIANTS
