@@ -467,3 +467,150 @@ def format_table(results: Sequence[dict]) -> str:
             lines.append(f"{'':<27}forecast MAE {f['mean']:.2e} (per horizon "
                          + ", ".join(f"{x:.2e}" for x in f["per_horizon"]) + f"; {f['forecasts']} forecasts)")
     return "\n".join(lines)
+
+
+# =============================================================================================
+# the one-command demo
+# =============================================================================================
+DEMO = {  # the shortest honest setting that shows the whole pipeline; see README "What the demo shows"
+    "tasks": ("peg", "chip", "cap", "wipe"),
+    "episodes": 10,  # oracle demonstrations per task
+    "steps": 1500,  # optimizer steps at batch 32 with the default model
+    "trials": 5,  # evaluation rollouts per task
+    "variant": "foretac",
+}
+
+
+def demo(out_dir: str | Path, device: str = "auto", settings: dict | None = None, progress: bool = True) -> dict:
+    """collect -> train -> eval on a small built-in setting; every stage resumes if rerun."""
+    s = {**DEMO, **(settings or {})}
+    out = Path(out_dir)
+    t0 = time.perf_counter()
+    print(f"[1/3] collecting {s['episodes']} oracle demonstrations per task for {', '.join(s['tasks'])} -> {out / 'data'}")
+    data.collect(s["tasks"], s["episodes"], out / "data", workers=2, seed=0, progress=progress)
+    run = out / s["variant"]
+    cfg = foretac.load_config(Path(__file__).with_name("configs") / "default.yaml",
+                              [f"model.variant={s['variant']}", f"train.steps={s['steps']}", f"device={device}",
+                               *s.get("overrides", ())])
+    print(f"[2/3] training {s['variant']} for {s['steps']} steps -> {run}")
+    last = run / "last.pt"
+    resume = last.exists()
+    if not (resume and foretac.read_checkpoint(last)["step"] >= cfg.train.steps):
+        train(out / "data", run, cfg, resume=resume, progress=progress)
+    print(f"[3/3] evaluating {s['trials']} closed-loop trials per task -> {run / 'eval_normal'}")
+    res = evaluate(last, s["tasks"], s["trials"], run / "eval_normal", device=device, progress=progress)
+    print(format_table([res]))
+    print(f"done in {time.perf_counter() - t0:.0f} s. data: {out / 'data'}  checkpoint: {last}  "
+          f"results: {run / 'eval_normal' / 'results.json'}")
+    return res
+
+
+# =============================================================================================
+# speed benchmark
+# =============================================================================================
+def _synthetic_batch(cfg: foretac.ModelConfig, B: int, seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    s = cfg.image_size
+    return {"images": torch.randint(0, 256, (B, cfg.n_cams, 3, s, s), dtype=torch.uint8, generator=g),
+            "instruction": ["insert the peg into the hole"] * B,
+            "state": torch.rand(B, cfg.state_dim, generator=g) * 2 - 1,
+            "tactile": torch.rand(B, cfg.tactile_history, 2, 7, 4, generator=g),
+            "actions": torch.randn(B, cfg.horizon, cfg.action_dim, generator=g),
+            "actions_mask": torch.ones(B, cfg.horizon, dtype=torch.bool),
+            "tactile_future": torch.rand(B, len(cfg.forecast_offsets), 2, 7, 4, generator=g)}
+
+
+def _peak_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux reports KiB
+
+
+def speed(config: str | Path, device: str = "auto", steps: int = 30, latency_calls: int = 100,
+          sim_steps: int = 600, data_dir: str | Path | None = None) -> dict:
+    """Throughput and latency measured in one run: model-only training, training through the data
+    pipeline, `sample_actions` latency, sim steps/s against the raw PyBullet bound, peak memory."""
+    import statistics
+    import tempfile
+
+    cfg = foretac.load_config(config)
+    dev = foretac.resolve_device(device if device != "auto" else cfg.device)
+    m, tc = cfg.model, cfg.train
+    B = tc.batch_size
+    torch.manual_seed(0)
+    model = ForeTacVLA(cfg).to(dev).train()
+    opt = _make_optimizer(model, tc)
+    gen = torch.Generator(device=dev).manual_seed(0)
+
+    def step(batch: dict) -> None:
+        loss, _ = model.loss(batch, 0.9, generator=gen)  # past the switch: the full forecast path runs
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(_trainable(model), tc.grad_clip)
+        opt.step()
+
+    def timed(fn: Callable[[], None], n: int) -> list[float]:
+        out = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            fn()
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+            out.append(time.perf_counter() - t0)
+        return out
+
+    synth = to_device(_synthetic_batch(m, B), dev)
+    timed(lambda: step(synth), 3)  # warm-up
+    model_only = timed(lambda: step(synth), steps)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        if data_dir is None:  # a small dataset in the real format, 64×64, 8 episodes × 300 steps
+            data_dir = Path(tmp) / "demos"
+            rng = np.random.default_rng(0)
+            for e in range(8):
+                T = 300
+                st = rng.standard_normal((T, m.state_dim)).astype(np.float32)
+                data.save_episode(Path(data_dir) / data.episode_name("peg", e), {
+                    "images": rng.integers(0, 256, (T, m.n_cams, 3, m.image_size, m.image_size), dtype=np.uint8),
+                    "state": st, "actions": st, "tactile": rng.random((T, 2, 7, 4), dtype=np.float32),
+                    "task": "peg", "instruction": "insert the peg into the hole", "seed": e, "success": True,
+                    "env": "sim", "interrupted": False})
+            data.index_folder(data_dir, env="sim", fps=data.FPS)
+        files = data.metadata_files(data.read_metadata(data_dir))
+        norm = data.Normalizer.from_episodes(files)
+        ds = data.EpisodeDataset(files, norm, m.horizon, m.tactile_history, m.forecast_offsets, cache_dir=Path(tmp) / "cache")
+        it = data.BatchSampler(len(ds), B, 0).iter_from(0)
+        load = timed(lambda: ds.get_batch(next(it)), steps)
+        pipe = timed(lambda: step(to_device(ds.get_batch(next(it)), dev)), steps)
+        ds.close()
+
+    model.eval()
+    obs = {k: v[:1] for k, v in synth.items() if k in ("images", "state", "tactile")}
+    obs["instruction"] = synth["instruction"][:1]
+    g1 = torch.Generator(device=dev).manual_seed(0)
+    with torch.inference_mode():
+        timed(lambda: model.sample_actions(obs, generator=g1), 10)
+        lat = sorted(timed(lambda: model.sample_actions(obs, generator=g1), latency_calls))
+
+    med = statistics.median
+    res = {
+        "device": str(dev), "torch_threads": torch.get_num_threads(), "variant": m.variant, "batch_size": B,
+        "params": model.num_params(),
+        "train_samples_per_s_model_only": round(B / med(model_only), 1),
+        "train_samples_per_s_pipeline": round(B / med(pipe), 1),
+        "pipeline_over_model_only": round(med(model_only) / med(pipe), 3),
+        "data_loading_ms_per_batch": round(1000 * med(load), 2),
+        "data_loading_fraction_of_step": round(med(load) / med(pipe), 3),
+        "sample_actions_ms_median": round(1000 * med(lat), 2),
+        "sample_actions_ms_p95": round(1000 * lat[int(0.95 * (len(lat) - 1))], 2),
+    }
+    try:
+        import sim
+
+        res["sim"] = sim.benchmark(steps=sim_steps)
+    except (ImportError, AttributeError) as e:
+        res["sim"] = f"unavailable ({e})"
+    res["peak_rss_mb"] = round(_peak_rss_mb(), 1)
+    res["targets"] = {"train_samples_per_s": ">= 200", "pipeline_over_model_only": ">= 0.9",
+                      "sample_actions_ms_median": "<= 16", "sim_render_over_raw": ">= 0.85"}
+    return res
