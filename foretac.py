@@ -523,37 +523,39 @@ class FutureTactileEncoder(nn.Module):
 # Action expert: flow matching conditioned on the prefix, time through adaptive RMSNorm
 # =============================================================================================
 class AdaRMSNorm(nn.Module):
-    """RMSNorm whose scale and shift come from the flow time embedding, plus a gate for the residual (π0.5)."""
+    """RMSNorm whose scale and shift come from the flow-time conditioning (π0.5's adaptive RMSNorm).
 
-    def __init__(self, dim: int, cond_dim: int):
+    The block computes every modulation of its three sub-layers in one linear layer (`ExpertBlock.mod`)
+    so that `sample_actions` can compute all integration steps' modulations in one batched call.
+    """
+
+    def __init__(self, dim: int):
         super().__init__()
         self.norm = nn.RMSNorm(dim, elementwise_affine=False)
-        self.mod = nn.Linear(cond_dim, 3 * dim)
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        scale, shift, gate = self.mod(cond)[:, None].chunk(3, dim=-1)  # 3 × [B, 1, E]
-        return self.norm(x) * (1 + scale) + shift, gate
+    def forward(self, x: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+        return self.norm(x) * (1 + scale) + shift  # [B, H, E]
 
 
 class ExpertBlock(nn.Module):
-    """Self-attention over the chunk, cross-attention to the prefix, MLP; each behind an AdaRMSNorm."""
+    """Self-attention over the chunk, cross-attention to the prefix, MLP; each behind an AdaRMSNorm
+    and a time-dependent residual gate."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         E = cfg.expert_width
-        self.n1, self.n2, self.n3 = AdaRMSNorm(E, E), AdaRMSNorm(E, E), AdaRMSNorm(E, E)
+        self.n1, self.n2, self.n3 = AdaRMSNorm(E), AdaRMSNorm(E), AdaRMSNorm(E)
+        self.mod = nn.Linear(E, 9 * E)  # (scale, shift, gate) for each of the 3 sub-layers
         self.self_attn = Attention(E, cfg.n_heads)
         self.cross_attn = Attention(E, cfg.n_heads, ctx_dim=cfg.width)
         self.mlp = MLP(E, cfg.mlp_ratio * E)
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor, prefix_kv: tuple[torch.Tensor, torch.Tensor],
+    def forward(self, x: torch.Tensor, mod: torch.Tensor, prefix_kv: tuple[torch.Tensor, torch.Tensor],
                 prefix_mask: torch.Tensor) -> torch.Tensor:
-        h, g = self.n1(x, cond)
-        x = x + g * self.self_attn(h)
-        h, g = self.n2(x, cond)
-        x = x + g * self.cross_attn(h, mask=prefix_mask, kv=prefix_kv)
-        h, g = self.n3(x, cond)
-        return x + g * self.mlp(h)  # [B, H, E]
+        s1, b1, g1, s2, b2, g2, s3, b3, g3 = mod.chunk(9, dim=-1)  # 9 × [B, 1, E]
+        x = x + g1 * self.self_attn(self.n1(x, s1, b1))
+        x = x + g2 * self.cross_attn(self.n2(x, s2, b2), mask=prefix_mask, kv=prefix_kv)
+        return x + g3 * self.mlp(self.n3(x, s3, b3))  # [B, H, E]
 
 
 class ActionExpert(nn.Module):
@@ -573,17 +575,21 @@ class ActionExpert(nn.Module):
         """Keys/values of the prefix for every block: computed once, reused at every integration step."""
         return [blk.cross_attn.project_kv(prefix) for blk in self.blocks]
 
-    def time_embedding(self, t: torch.Tensor) -> torch.Tensor:
+    def modulations(self, t: torch.Tensor) -> list[torch.Tensor]:
+        """Flow time [N] -> each block's AdaRMSNorm modulations [N, 1, 9E] (sinusoidal embedding + MLP)."""
         E = self.pos.shape[-1]
         freqs = torch.exp(-math.log(10_000.0) * torch.arange(E // 2, device=t.device) / (E // 2))  # [E/2]
-        ang = t[:, None] * 1000.0 * freqs  # [B, E/2]
-        return self.time_mlp(torch.cat([ang.sin(), ang.cos()], dim=-1))  # [B, E]
+        ang = t[:, None] * 1000.0 * freqs  # [N, E/2]
+        cond = self.time_mlp(torch.cat([ang.sin(), ang.cos()], dim=-1))  # [N, E]
+        return [blk.mod(F.silu(cond))[:, None] for blk in self.blocks]  # L × [N, 1, 9E]
 
-    def forward(self, x_t: torch.Tensor, t: torch.Tensor, kv: list, prefix_mask: torch.Tensor) -> torch.Tensor:
-        cond = self.time_embedding(t)  # [B, E]
+    def forward(self, x_t: torch.Tensor, t: torch.Tensor, kv: list, prefix_mask: torch.Tensor,
+                mods: list[torch.Tensor] | None = None) -> torch.Tensor:
+        """x_t [B, H, A], t [B] -> velocity [B, H, A]; `mods` = `modulations(t)` when precomputed."""
+        mods = self.modulations(t) if mods is None else mods
         x = self.action_in(x_t) + self.pos  # [B, H, E]
-        for blk, blk_kv in zip(self.blocks, kv):
-            x = blk(x, cond, blk_kv, prefix_mask)
+        for blk, blk_kv, mod in zip(self.blocks, kv, mods):
+            x = blk(x, mod, blk_kv, prefix_mask)
         return self.action_out(self.norm(x))  # [B, H, A]
 
 
@@ -718,9 +724,12 @@ class ForeTacVLA(nn.Module):
         B = prefix.shape[0]
         x = torch.randn((B, c.horizon, c.action_dim), device=prefix.device, generator=generator)  # x_1 = ε
         dt = 1.0 / c.flow_steps
+        # The integration times are known in advance: every step's time modulations in one call.
+        times = 1.0 - dt * torch.arange(c.flow_steps, device=prefix.device, dtype=prefix.dtype)  # [steps]
+        mods = self.expert.modulations(times)  # L × [steps, 1, 9E]
         for i in range(c.flow_steps):
-            t = torch.full((B,), 1.0 - i * dt, device=prefix.device)
-            x = x - dt * self.expert(x, t, kv, prefix_mask)  # x_{t-dt} = x_t - dt·v
+            t = times[i].expand(B)  # [B]
+            x = x - dt * self.expert(x, t, kv, prefix_mask, [m[i:i + 1] for m in mods])  # x_{t-dt} = x_t - dt·v
         return x  # [B, H, A]
 
     @torch.no_grad()
