@@ -120,6 +120,7 @@ def save_episode(path: str | os.PathLike, episode: dict) -> Path:
             np.savez_compressed(f, **arrays)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; episode files are data to share
     return path
 
 
@@ -296,7 +297,7 @@ class _AttemptRunner:
         if ep["success"]:
             name = episode_name(task, seed)
             save_episode(self.out / name, ep)
-        config = getattr(self.env, "config", None)
+        config = getattr(self.env, "config", None) or getattr(self.env, "cfg", None)
         return {"task": task, "attempt": attempt, "seed": seed, "success": ep["success"], "file": name,
                 "steps": int(ep["state"].shape[0]),
                 "env_config": to_dict(config) if dataclasses.is_dataclass(config) else None}
@@ -492,11 +493,12 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
     env_config = old.get("sim_config") if old else None
     t0 = time.perf_counter()
     args = (env_factory, condition, image_size, out)
-    pool = _InlinePool(*args) if workers == 1 else _ProcessPool(workers, *args)
+    pool: _InlinePool | _ProcessPool | None = None  # started at the first attempt: a finished run starts nothing
     try:
         pending = 0
         while True:
             while pending < workers and (job := next_job()) is not None:
+                pool = pool or (_InlinePool(*args) if workers == 1 else _ProcessPool(workers, *args))
                 pool.submit(job)
                 pending += 1
             if pending == 0:
@@ -514,7 +516,8 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
             bar.update(int(r["success"]))
             bar.set_postfix(expert=f"{n_ok / n_run:.0%}", attempts=n_run)
     finally:
-        pool.close()
+        if pool is not None:
+            pool.close()
         bar.close()
     seconds = time.perf_counter() - t0
 

@@ -448,3 +448,20 @@ def test_cli_collect_unknown_task_exits_2(capsys):
 
     assert cli.main(["collect", "--tasks", "peg,bogus", "--episodes", "1", "--out", "unused"]) == 2
     assert "unknown task 'bogus'" in capsys.readouterr().err
+
+
+def test_collect_with_the_real_simulator_is_worker_independent(tmp_path):
+    """One oracle demonstration of two tasks through the real sim, with 1 and with 2 workers."""
+    pytest.importorskip("sim")
+    a = data.collect(["peg", "wipe"], 1, tmp_path / "w1", workers=1, image_size=16, progress=False)
+    data.collect(["peg", "wipe"], 1, tmp_path / "w2", workers=2, image_size=16, progress=False)
+    assert all(r["episodes"] == 1 for r in a["tasks"].values())
+    m1, m2 = data.read_metadata(tmp_path / "w1"), data.read_metadata(tmp_path / "w2")
+    assert m1["episodes"] == m2["episodes"] and m1["sim_config"] == m2["sim_config"] is not None
+    for e in m1["episodes"]:
+        assert episodes_equal(tmp_path / "w1" / e["file"], tmp_path / "w2" / e["file"])
+    files = data.metadata_files(m1)
+    ds = data.EpisodeDataset(files, data.Normalizer.from_episodes(files))
+    b = ds.get_batch(np.arange(0, len(ds), 50))
+    assert b["images"].shape[1:] == (2, 3, 16, 16) and torch.isfinite(b["actions"]).all()
+    assert (b["tactile"] >= 0).all() and (b["tactile"] <= 1).all()  # sensor units, not normalized
