@@ -6,6 +6,7 @@ Commands
   train              train a variant on collected demonstrations
   eval               closed-loop success rates in sim (or on the real cell)
   experts            success table of the scripted controllers (oracle / nominal / tactile)
+  bench              train + evaluate several variants on one dataset (the paper's Tables I / II)
   speed              throughput / latency / memory benchmark
   robot-check        connect to every part of the real cell, read one frame, move nothing
   calibrate-tactile  record the no-contact baseline of the real tactile pads
@@ -90,6 +91,22 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="runs/demo", help="folder for data, checkpoints and results")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("bench", help="train and evaluate several variants on one dataset (Tables I / II)",
+                       description="For each variant: train (resuming or reusing a finished run), evaluate, then one "
+                                   "table, bench.json and bench.png. Rerun the same command to resume.")
+    p.add_argument("--data", default="data/demos", help="folder written by `collect`")
+    p.add_argument("--variants", default="foretac,vla", help="comma-separated, from " + ", ".join(VARIANTS))
+    p.add_argument("--out", default="runs/bench")
+    p.add_argument("--config", default="configs/default.yaml")
+    p.add_argument("--steps", type=int, default=None, help="optimizer steps per variant (overrides train.steps)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--tasks", default="all")
+    p.add_argument("--trials", type=int, default=20)
+    p.add_argument("--conditions", default="normal", help="comma-separated: normal, low_light, clutter")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("speed", help="throughput / latency / memory benchmark (prints JSON)")
     p.add_argument("--config", default="configs/default.yaml")
@@ -186,6 +203,24 @@ def cmd_demo(args: argparse.Namespace) -> int:
     import pipeline
 
     pipeline.demo(args.out, device=args.device)
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    import pipeline
+    import sim
+
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    bad = [v for v in variants if v not in VARIANTS]
+    if bad or not variants:
+        raise UserError(f"unknown variant '{bad[0] if bad else args.variants}'; choose from {', '.join(VARIANTS)}.")
+    conditions = [c.strip() for c in args.conditions.split(",") if c.strip()]
+    badc = [c for c in conditions if c not in sim.CONDITIONS]
+    if badc:
+        raise UserError(f"unknown condition '{badc[0]}'; choose from {', '.join(sim.CONDITIONS)}.")
+    overrides = list(args.set) + ([f"train.steps={args.steps}"] if args.steps is not None else [])
+    pipeline.bench(args.data, args.out, variants, args.config, overrides, _tasks(args.tasks), args.trials, conditions,
+                   args.device, progress=not args.no_progress)
     return 0
 
 

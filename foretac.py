@@ -150,7 +150,7 @@ class TrainConfig:
     lr: float = 3e-4
     min_lr_ratio: float = 0.1
     weight_decay: float = 0.01
-    warmup_steps: int = 200
+    warmup_steps: int = 200  # capped at steps // 10 so that short runs are not all warmup
     grad_clip: float = 1.0
     seed: int = 0
     val_fraction: float = 0.1  # episodes held out for validation loss and forecast MAE

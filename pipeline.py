@@ -35,10 +35,12 @@ from foretac import Config, ForeTacVLA
 # training
 # =============================================================================================
 def lr_at(step: int, cfg: foretac.TrainConfig) -> float:
-    """Linear warmup over `warmup_steps`, then cosine decay from lr to min_lr_ratio·lr at `steps`."""
-    if step < cfg.warmup_steps:
-        return cfg.lr * (step + 1) / cfg.warmup_steps
-    frac = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+    """Linear warmup over `warmup_steps` (at most a tenth of the run, so that a short run is not all
+    warmup), then cosine decay from lr to min_lr_ratio·lr at `steps`."""
+    warmup = max(1, min(cfg.warmup_steps, cfg.steps // 10))
+    if step < warmup:
+        return cfg.lr * (step + 1) / warmup
+    frac = (step - warmup) / max(1, cfg.steps - warmup)
     return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, frac))))
 
 
@@ -614,3 +616,68 @@ def speed(config: str | Path, device: str = "auto", steps: int = 30, latency_cal
     res["targets"] = {"train_samples_per_s": ">= 200", "pipeline_over_model_only": ">= 0.9",
                       "sample_actions_ms_median": "<= 16", "sim_render_over_raw": ">= 0.85"}
     return res
+
+
+# =============================================================================================
+# bench: train and evaluate several variants on one dataset (the paper's Tables I / II)
+# =============================================================================================
+def bench(data_dir: str | Path, out_dir: str | Path, variants: Sequence[str], config: str | Path,
+          overrides: Sequence[str] = (), tasks: Sequence[str] = ("peg", "chip", "cap", "wipe"), trials: int = 20,
+          conditions: Sequence[str] = ("normal",), device: str = "auto", make_env: Callable | None = None,
+          progress: bool = True) -> dict:
+    """For each variant: train (or resume, or reuse a finished run), then evaluate under each condition.
+
+    Writes `out_dir/bench.json` (after every evaluation, so partial results survive) and
+    `out_dir/bench.png` (success per task with 95 % intervals). -> the bench dict.
+    """
+    out = Path(out_dir)
+    report: dict[str, Any] = {"data": str(data_dir), "tasks": list(tasks), "trials": trials, "runs": {}}
+    for v in variants:
+        cfg = foretac.load_config(config, [f"model.variant={v}", f"device={device}", *overrides])
+        run = out / v
+        last = run / "last.pt"
+        done = last.exists() and foretac.read_checkpoint(last)["step"] >= cfg.train.steps
+        if not done:
+            train(data_dir, run, cfg, resume=last.exists(), progress=progress)
+        summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
+        entry = {"train": summary, "eval": {}}
+        for cond in conditions:
+            entry["eval"][cond] = evaluate(last, tasks, trials, run / f"eval_{cond}", condition=cond,
+                                           device=device, make_env=make_env, progress=progress)
+            report["runs"][v] = entry
+            report["peak_rss_mb"] = round(_peak_rss_mb(), 1)
+            atomic_write_text(out / "bench.json", json.dumps(report, indent=2))
+    results = [e["eval"][c] for e in report["runs"].values() for c in conditions]
+    print(format_table(results))
+    plot_bench(results, out / "bench.png")
+    print(f"bench: {out / 'bench.json'}, {out / 'bench.png'}")
+    return report
+
+
+def plot_bench(results: Sequence[dict], path: Path) -> None:
+    """Grouped bars: success rate per task (and the average) for each variant/condition, with 95 % Wilson intervals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(results[0]["tasks"]) + ["average"]
+    fig, ax = plt.subplots(figsize=(1.6 * len(tasks) + 2, 3.2))
+    width = 0.8 / len(results)
+    for i, r in enumerate(results):
+        cells = [r["tasks"][t] for t in tasks[:-1]] + [r["average"]]
+        rates = np.array([c["rate"] for c in cells])
+        err = np.array([[c["rate"] - c["ci95"][0], c["ci95"][1] - c["rate"]] for c in cells]).T
+        xs = np.arange(len(tasks)) + (i - (len(results) - 1) / 2) * width
+        ax.bar(xs, 100 * rates, width, yerr=100 * err, capsize=3, label=f"{r['variant']} ({r['condition']})")
+    ax.set_xticks(np.arange(len(tasks)), tasks)
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    ax.set_title(f"closed-loop success, {results[0]['average']['trials'] // max(1, len(tasks) - 1)} trials per task")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    os.replace(tmp, path)

@@ -48,6 +48,8 @@ def test_lr_schedule_warmup_then_cosine():
     assert lrs[0] == pytest.approx(0.1) and lrs[9] == pytest.approx(1.0)
     assert all(a >= b for a, b in zip(lrs[10:], lrs[11:]))
     assert pipeline.lr_at(100, tc) == pytest.approx(0.1)
+    short = foretac.TrainConfig(steps=30, warmup_steps=200, lr=1.0)
+    assert pipeline.lr_at(2, short) == pytest.approx(1.0)  # warmup capped at a tenth of the run
 
 
 def test_train_writes_checkpoints_logs_and_learns(dataset, tmp_path):
@@ -210,6 +212,17 @@ def test_policy_and_evaluate_resume(dataset, tmp_path):
     assert res2 == res and len((out / "episodes.jsonl").read_text().splitlines()) == 4
     table = pipeline.format_table([res])
     assert "peg" in table and "forecast MAE" in table
+
+
+def test_bench_trains_evaluates_and_reuses_finished_runs(dataset, tmp_path):
+    out = tmp_path / "bench"
+    kw = dict(overrides=["train.steps=3"], tasks=["peg"], trials=1, make_env=lambda task: _LineEnv(), progress=False)
+    rep = pipeline.bench(dataset, out, ["foretac", "vla"], SMOKE, **kw)
+    assert set(rep["runs"]) == {"foretac", "vla"} and (out / "bench.png").stat().st_size > 1000
+    assert json.loads((out / "bench.json").read_text())["runs"]["vla"]["eval"]["normal"]["average"]["trials"] == 1
+    stamp = (out / "vla" / "last.pt").stat().st_mtime_ns
+    pipeline.bench(dataset, out, ["vla"], SMOKE, **kw)
+    assert (out / "vla" / "last.pt").stat().st_mtime_ns == stamp  # finished run reused, not retrained
 
 
 def test_eval_seeds_never_overlap_collection_seeds():
