@@ -107,6 +107,9 @@ def save_episode(path: str | os.PathLike, episode: dict) -> Path:
         raise ValueError(f"episode path {path} must end in .npz")
     ep = dict(episode)
     ep.setdefault("format_version", FORMAT_VERSION)
+    for k in SCALAR_KEYS:  # numpy scalars (np.bool_, np.int64) -> Python ones
+        if isinstance(ep.get(k), np.generic):
+            ep[k] = ep[k].item()
     for k in ("state", "actions", "tactile"):
         ep[k] = np.ascontiguousarray(ep[k], dtype=np.float32)
     problem = episode_problem(ep)
@@ -131,7 +134,7 @@ def load_episode(path: str | os.PathLike, keys: Sequence[str] = ARRAY_KEYS) -> d
         raise UserError(f"episode file '{path}' does not exist; rerun collect to regenerate it.")
     try:
         with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in (*keys, *SCALAR_KEYS) if f"{k}" not in z.files]
+            missing = [k for k in (*keys, *SCALAR_KEYS) if k not in z.files]
             if missing:
                 raise UserError(_corrupt(path, f"missing {', '.join(missing)}"))
             ep = {k: z[k] for k in keys}

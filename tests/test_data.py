@@ -99,6 +99,7 @@ def episodes_equal(a: Path, b: Path) -> bool:
 # ---------------------------------------------------------------------------------------------
 def test_save_load_round_trip(tmp_path):
     ep = make_episode(T=7)
+    ep["success"], ep["seed"] = np.bool_(True), np.int64(0)  # numpy scalars are accepted
     path = data.save_episode(tmp_path / "peg_000000.npz", ep)
     assert sorted(os.listdir(tmp_path)) == ["peg_000000.npz"]  # no stray temporary, no doubled .npz suffix
     back = data.load_episode(path)
