@@ -1,0 +1,901 @@
+"""Tests of the real-cell code without hardware: `pytest tests/test_robot.py -q` (a few seconds).
+
+- The gripper client talks to `URCapServer`, a small server on 127.0.0.1 that speaks the Robotiq
+  URCap socket protocol (SET ... -> ack, GET VAR -> VAR value) in front of a simulated 2F-85.
+- The pads are read through the real `pyrobotiqtactile` package from `FakeTSF85`, which sits on
+  the master side of a pseudo-terminal, waits for the autosend command and streams framed packets.
+- The arm is `FakeUR`, an object with `ur_rtde`'s method names (RTDE itself needs a controller or
+  URSim), which records what it was sent and tracks each servoJ target.
+"""
+from __future__ import annotations
+
+import os
+import select
+import socket
+import threading
+import time
+import tty
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pyrobotiqtactile")
+pytest.importorskip("serial")
+
+import robot  # noqa: E402
+from common import UserError  # noqa: E402
+
+
+# ---------------------------------------------------------------------------------------------
+# protocol peers and fakes
+# ---------------------------------------------------------------------------------------------
+class URCapServer:
+    """The Robotiq URCap socket protocol on loopback, backed by a simulated 2F-85.
+
+    The fingers travel the full stroke in stroke_s at SPE = 255; with `object_at` set, closing
+    stops there (OBJ = 2). close_on / silent_on: a request starting with that text closes the
+    connection / gets no answer. newline=False answers without line endings, as some URCaps do.
+    """
+
+    def __init__(self, object_at: int | None = None, close_on: str | None = None, silent_on: str | None = None,
+                 newline: bool = True, active: bool = False, activation_s: float = 0.05, stroke_s: float = 0.1):
+        self.object_at, self.close_on, self.silent_on, self.newline = object_at, close_on, silent_on, newline
+        self.activation_s, self.stroke_s = activation_s, stroke_s
+        self.reg = {"ACT": int(active), "GTO": int(active), "PRE": 0, "POS": 0, "SPE": 255, "FOR": 100,
+                    "STA": 3 if active else 0, "OBJ": 3, "FLT": 0, "ATR": 0}
+        self.requests: list[str] = []
+        self._t_act: float | None = None
+        self._t = time.monotonic()
+        self._pos = 0.0
+        self._lock = threading.Lock()
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen()
+        self.sock.settimeout(0.1)
+        self.port = self.sock.getsockname()[1]
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def _update(self) -> None:
+        """Advance the simulated gripper to now."""
+        now = time.monotonic()
+        dt, self._t = now - self._t, now
+        r = self.reg
+        if r["ACT"] == 0:
+            r["STA"], self._t_act = 0, None
+            return
+        if r["STA"] != 3:
+            r["STA"] = 3 if now - self._t_act >= self.activation_s else 1
+            return
+        if not r["GTO"]:
+            return
+        target = float(r["PRE"])
+        if self.object_at is not None and target > self.object_at:
+            target = float(max(self.object_at, self._pos)) if self._pos <= self.object_at else target
+        step = 255.0 / self.stroke_s * max(r["SPE"], 1) / 255.0 * dt
+        self._pos += float(np.clip(target - self._pos, -step, step))
+        r["POS"] = int(round(self._pos))
+        if abs(self._pos - target) > 1e-9:
+            r["OBJ"] = 0
+        elif self.object_at is not None and r["PRE"] > self.object_at and r["POS"] == self.object_at:
+            r["OBJ"] = 2
+        else:
+            r["OBJ"] = 3
+
+    def _answer(self, line: str) -> str:
+        words = line.split()
+        with self._lock:
+            self._update()
+            if words[0] == "SET" and len(words) >= 3 and len(words) % 2 == 1:
+                for name, value in zip(words[1::2], words[2::2]):
+                    name = "PRE" if name == "POS" else name  # SET POS is the request; GET POS the measurement
+                    if name == "ACT" and int(value) == 1 and self.reg["ACT"] == 0:
+                        self._t_act = time.monotonic()
+                        self.reg["STA"] = 1
+                    if name == "PRE" and self.reg["OBJ"] != 0:
+                        self.reg["OBJ"] = 0
+                    self.reg[name] = int(value)
+                return "ack"
+            if words[0] == "GET" and len(words) == 2 and words[1] in self.reg:
+                return f"{words[1]} {self.reg[words[1]]}"
+            return "?"
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, _ = self.sock.accept()
+            except socket.timeout:
+                continue
+            threading.Thread(target=self._client, args=(conn,), daemon=True).start()
+
+    def _client(self, conn: socket.socket) -> None:
+        conn.settimeout(0.1)
+        buf = b""
+        with conn:
+            while not self._stop.is_set():
+                try:
+                    chunk = conn.recv(1024)
+                except socket.timeout:
+                    continue
+                if not chunk:
+                    return
+                buf += chunk
+                while b"\n" in buf:
+                    raw, buf = buf.split(b"\n", 1)
+                    line = raw.decode().strip()
+                    self.requests.append(line)
+                    if self.close_on and line.startswith(self.close_on):
+                        return
+                    if self.silent_on and line.startswith(self.silent_on):
+                        continue
+                    conn.sendall((self._answer(line) + ("\n" if self.newline else "")).encode())
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1)
+        self.sock.close()
+
+
+class FakeTSF85:
+    """A TSF-85 on the master side of a pseudo-terminal, speaking the framing pyrobotiqtactile decodes.
+
+    Waits for the autosend command (0x9A, crc, 0x58|0x59, len=1, period_ms), then streams one packet
+    per period: header (0x9A, 0x00, 0x61, len) + per finger [0x10 | finger << 2, 28 big-endian uint16]
+    + [0x70 | finger << 2, uint64 timestamp]. `garble` inserts random bytes (start bytes included).
+    """
+
+    def __init__(self, maps: np.ndarray, seed: int = 0):
+        self.maps = np.asarray(maps, dtype=np.uint16)  # [2, 7, 4], finger id first
+        self.garble = False
+        self.streaming = True
+        self.period_ms: int | None = None
+        self.commands: list[tuple[int, bytes]] = []
+        self.rng = np.random.default_rng(seed)
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        os.set_blocking(self.master, False)
+        self.port = os.ttyname(self.slave)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def packet(self, ticks: int) -> bytes:
+        body = bytearray()
+        for finger in range(2):
+            body.append(0x10 | (finger << 2))
+            body += self.maps[finger].astype(">u2").tobytes()  # row-major 7 x 4
+            body.append(0x70 | (finger << 2))
+            body += int(ticks).to_bytes(8, "big")
+        return bytes([0x9A, 0x00, 0x61, len(body)]) + bytes(body)
+
+    def _run(self) -> None:
+        inbox, ticks, next_t = b"", 0, time.monotonic()
+        while not self._stop.is_set():
+            if select.select([self.master], [], [], 0.001)[0]:
+                try:
+                    inbox += os.read(self.master, 256)
+                except OSError:
+                    return
+                while len(inbox) >= 4 and inbox[0] == 0x9A and len(inbox) >= 4 + inbox[3]:
+                    cmd, data, inbox = inbox[2], inbox[4:4 + inbox[3]], inbox[4 + inbox[3]:]
+                    self.commands.append((cmd, data))
+                    if cmd in (0x58, 0x59) and len(data) == 1:
+                        self.period_ms = data[0]
+            if self.period_ms and self.streaming and time.monotonic() >= next_t:
+                ticks += 1
+                out = self.packet(ticks)
+                if self.garble:
+                    junk = self.rng.integers(0, 256, int(self.rng.integers(1, 40)), dtype=np.uint8).tobytes()
+                    out = junk + b"\x9a" + out
+                try:
+                    os.write(self.master, out)
+                except (BlockingIOError, OSError):
+                    pass  # the reader is behind or gone; a real sensor drops frames too
+                next_t = time.monotonic() + self.period_ms / 1000.0
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1)
+        os.close(self.master)
+        os.close(self.slave)
+
+
+class FakeUR:
+    """ur_rtde's RTDEControlInterface + RTDEReceiveInterface method names; the arm reaches each servoJ target.
+
+    `drive` moves the joints by that much per getActualQ call (a person or teleop rig moving the
+    arm); `fail` is an exception raised by the next servoJ / getActualQ.
+    """
+
+    def __init__(self, q0, cfg: robot.RobotConfig):
+        self.q = np.array(q0, dtype=float)
+        self.cfg = cfg
+        self.force = np.zeros(6)
+        self.calls: list[tuple] = []
+        self.drive: np.ndarray | None = None
+        self.fail: BaseException | None = None
+        self.fail_after = 0
+        self.dt = 1.0 / cfg.control_hz
+
+    def _maybe_fail(self) -> None:
+        if self.fail is not None:
+            if self.fail_after <= 0:
+                raise self.fail
+            self.fail_after -= 1
+
+    # control
+    def initPeriod(self) -> float:
+        return time.perf_counter()
+
+    def waitPeriod(self, t: float) -> None:
+        time.sleep(max(0.0, t + self.dt - time.perf_counter()))
+
+    def servoJ(self, q, speed, acceleration, t, lookahead_time, gain) -> bool:
+        self._maybe_fail()
+        self.calls.append(("servoJ", list(q), t, lookahead_time, gain))
+        self.q = np.array(q, dtype=float)
+        return True
+
+    def servoStop(self, a: float = 10.0) -> bool:
+        self.calls.append(("servoStop",))
+        return True
+
+    def stopScript(self) -> None:
+        self.calls.append(("stopScript",))
+
+    def setWatchdog(self, min_frequency: float = 10.0) -> bool:
+        return True
+
+    def kickWatchdog(self) -> bool:
+        return True
+
+    def teachMode(self) -> bool:
+        self.calls.append(("teachMode",))
+        return True
+
+    def endTeachMode(self) -> bool:
+        self.calls.append(("endTeachMode",))
+        return True
+
+    def disconnect(self) -> None:
+        self.calls.append(("disconnect",))
+
+    # receive
+    def isConnected(self) -> bool:
+        return True
+
+    def getActualQ(self) -> list[float]:
+        self._maybe_fail()
+        if self.drive is not None:
+            self.q = self.q + self.drive
+        return self.q.tolist()
+
+    def getTargetQ(self) -> list[float]:
+        return (self.q + 0.001).tolist()
+
+    def getActualTCPPose(self) -> list[float]:
+        a = self.cfg.arm
+        return [*robot.forward_kinematics(self.q, a.dh_a, a.dh_d, a.dh_alpha, a.tcp_offset_m), 0.0, 3.14, 0.0]
+
+    def getActualTCPForce(self) -> list[float]:
+        return self.force.tolist()
+
+    def isProtectiveStopped(self) -> bool:
+        return False
+
+    def isEmergencyStopped(self) -> bool:
+        return False
+
+    def names(self) -> list[str]:
+        return [c[0] for c in self.calls]
+
+
+class FakeCameras:
+    """Two camera frames of the configured size (the RealSense USB link has no protocol we could speak)."""
+
+    def __init__(self, size: tuple[int, int]):
+        H, W = size
+        self.frame = np.random.default_rng(0).integers(0, 256, (2, 3, H, W), dtype=np.uint8)
+
+    def read(self) -> np.ndarray:
+        return self.frame.copy()
+
+    def close(self) -> None:
+        pass
+
+
+class ScriptedKeys:
+    """Operator input: answers to prompts in order ('q' = stop once they run out), and marks by poll count."""
+
+    def __init__(self, answers: list[str], marks: dict[int, str] | None = None):
+        self.answers, self.marks, self.polls, self.prompts = list(answers), dict(marks or {}), 0, []
+
+    def wait_line(self, prompt: str, keepalive=None) -> str:
+        self.prompts.append(prompt)
+        return self.answers.pop(0) if self.answers else "q"
+
+    def poll(self) -> str | None:
+        self.polls += 1
+        return self.marks.get(self.polls)
+
+
+# ---------------------------------------------------------------------------------------------
+# fixtures
+# ---------------------------------------------------------------------------------------------
+LEFT = (100 + 10 * np.arange(28)).reshape(7, 4)  # distinct per taxel: catches row/col or finger mix-ups
+RIGHT = (2000 + 7 * np.arange(28)).reshape(7, 4)
+
+
+@pytest.fixture
+def tsf():
+    fake = FakeTSF85(np.stack([LEFT, RIGHT]))
+    yield fake
+    fake.close()
+
+
+@pytest.fixture
+def urcap():
+    server = URCapServer()
+    yield server
+    server.close()
+
+
+def make_cfg(tmp_path: Path, tactile_port: str = "/dev/null", **safety) -> robot.RobotConfig:
+    cfg = robot.RobotConfig(control_hz=200.0, image_size=(32, 40), max_steps=50)
+    cfg.tactile = robot.TactileConfig(left_port=tactile_port, right_port=tactile_port, update_period_ms=5,
+                                      calibration_file=str(tmp_path / "tactile.json"), calibration_frames=10)
+    cfg.gripper = robot.GripperConfig(timeout_s=0.5, activation_timeout_s=2.0)
+    cfg.safety = robot.SafetyConfig(**{"max_joint_step_rad": 0.05, "action_deadline_s": 0.05, **safety})
+    return cfg
+
+
+def gripper_for(server: URCapServer, **kw) -> robot.Gripper:
+    return robot.Gripper(robot.GripperConfig(port=server.port, **{"timeout_s": 0.5, "activation_timeout_s": 2.0, **kw}),
+                         "127.0.0.1").connect()
+
+
+def wait_until(cond, timeout_s: float = 2.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        assert time.monotonic() < deadline, "condition not reached in time"
+        time.sleep(0.01)
+
+
+# ---------------------------------------------------------------------------------------------
+# gripper vs URCap-protocol server
+# ---------------------------------------------------------------------------------------------
+def test_gripper_activates_moves_and_reports_object(urcap):
+    urcap.object_at = 150
+    g = gripper_for(urcap)
+    g.activate()
+    assert g.get("STA") == 3 and "SET ACT 0" in urcap.requests and "SET ACT 1" in urcap.requests
+    g.move(1.0)
+    g.move(1.0)  # unchanged command: no second request
+    assert sum(r.startswith("SET POS 255") for r in urcap.requests) == 1
+    wait_until(lambda: g.get("OBJ") != 0)
+    assert g.get("OBJ") == 2  # stopped on the object while closing
+    assert g.opening() == pytest.approx(150 / 255, abs=0.01)
+    g.move(0.0)
+    wait_until(lambda: g.get("OBJ") == 3)
+    assert g.opening() == 0.0 and g.status()["POS"] == 0
+    g.close()
+
+
+def test_gripper_already_active_is_not_reset():
+    server = URCapServer(active=True)
+    try:
+        g = gripper_for(server)
+        g.activate()
+        assert not any(r.startswith("SET ACT") for r in server.requests)  # would drop a grasped object
+    finally:
+        server.close()
+
+
+def test_gripper_opening_uses_calibrated_range(urcap):
+    g = gripper_for(urcap, pos_open=3, pos_closed=230)
+    g.activate()
+    assert g.move(0.5) == round(3 + 0.5 * 227)
+    wait_until(lambda: g.get("OBJ") == 3)
+    assert g.opening() == pytest.approx(0.5, abs=0.01)
+
+
+def test_gripper_answers_without_newline():
+    server = URCapServer(newline=False)
+    try:
+        g = gripper_for(server)
+        g.activate()
+        assert g.get("STA") == 3
+    finally:
+        server.close()
+
+
+def test_gripper_server_closing_mid_command_is_a_clear_error():
+    server = URCapServer(close_on="GET OBJ")
+    try:
+        g = gripper_for(server, timeout_s=2.0)
+        assert g.get("STA") == 0
+        t0 = time.monotonic()
+        with pytest.raises(robot.HardwareError, match=f"127.0.0.1:{server.port} closed the connection during 'GET OBJ'"):
+            g.get("OBJ")
+        assert time.monotonic() - t0 < 1.0  # noticed at once, not after the timeout
+    finally:
+        server.close()
+
+
+def test_gripper_silent_server_times_out():
+    server = URCapServer(silent_on="GET POS")
+    try:
+        g = gripper_for(server, timeout_s=0.2)
+        t0 = time.monotonic()
+        with pytest.raises(robot.HardwareError, match="no answer to 'GET POS'"):
+            g.opening()
+        assert time.monotonic() - t0 < 1.0
+    finally:
+        server.close()
+
+
+def test_gripper_unreachable_names_address():
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()  # nothing listens there now
+    with pytest.raises(robot.HardwareError, match=f"127.0.0.1:{port}"):
+        robot.Gripper(robot.GripperConfig(port=port, timeout_s=0.2), "127.0.0.1").connect()
+
+
+# ---------------------------------------------------------------------------------------------
+# tactile through pyrobotiqtactile vs a fake TSF-85 on a pseudo-terminal
+# ---------------------------------------------------------------------------------------------
+def test_tactile_decodes_both_maps(tsf, tmp_path):
+    cfg = make_cfg(tmp_path, tsf.port)
+    pads = robot.TactilePads(cfg.tactile).connect()
+    try:
+        assert tsf.period_ms == 5 and (0x58, bytes([5])) in tsf.commands  # synchronous autosend was requested
+        raw = pads.read_raw()
+        assert raw.shape == (2, 7, 4) and raw.dtype == np.float32
+        np.testing.assert_array_equal(raw[0], LEFT)
+        np.testing.assert_array_equal(raw[1], RIGHT)
+    finally:
+        pads.close()
+
+
+def test_tactile_finger_ids_select_pads(tsf, tmp_path):
+    cfg = make_cfg(tmp_path, tsf.port)
+    cfg.tactile.left_finger, cfg.tactile.right_finger = 1, 0
+    pads = robot.TactilePads(cfg.tactile).connect()
+    try:
+        raw = pads.read_raw()
+        np.testing.assert_array_equal(raw[0], RIGHT)
+        np.testing.assert_array_equal(raw[1], LEFT)
+    finally:
+        pads.close()
+
+
+def test_tactile_calibration_and_normalization(tsf, tmp_path):
+    cfg = make_cfg(tmp_path, tsf.port)
+    pads = robot.TactilePads(cfg.tactile).connect()
+    try:
+        robot.calibrate_tactile(cfg, tactile=pads, log=lambda m: None)
+        cal = robot.TactileCalibration.load(cfg.tactile.calibration_file, cfg.tactile)
+        np.testing.assert_allclose(cal.baseline, np.stack([LEFT, RIGHT]))
+        pads.calibration = cal
+        contact = np.stack([LEFT, RIGHT]).copy()
+        contact[0, 3, 2] += 1000  # half of full_scale_counts = 2000
+        contact[1, 6, 0] += 5000  # beyond saturation
+        tsf.maps = contact.astype(np.uint16)
+        time.sleep(0.05)
+        obs, norm = pads.read()
+        expected = np.zeros((2, 7, 4))
+        expected[0, 3, 2], expected[1, 6, 0] = 0.5, 2.5
+        np.testing.assert_allclose(norm, expected, atol=1e-6)
+        assert obs.max() == 1.0 and obs.min() == 0.0 and obs[0, 3, 2] == pytest.approx(0.5)
+        safety = robot.SafetyLayer(cfg.safety, cfg.arm)
+        assert "right pad taxel (row 6, col 0)" in safety.overload(norm, np.zeros(6))
+    finally:
+        pads.close()
+
+
+def test_tactile_garbled_stream_does_not_crash(tsf, tmp_path):
+    cfg = make_cfg(tmp_path, tsf.port)
+    pads = robot.TactilePads(cfg.tactile).connect()
+    try:
+        tsf.garble = True
+        for _ in range(30):  # bounded: ~0.3 s of garbled traffic
+            raw = pads.read_raw()
+            assert raw.shape == (2, 7, 4) and np.isfinite(raw).all()
+            time.sleep(0.01)
+        tsf.garble = False
+        time.sleep(0.05)
+        for _ in range(20):  # the parser resynchronizes on the next clean packets
+            raw = pads.read_raw()
+            if np.array_equal(raw, np.stack([LEFT, RIGHT])):
+                break
+            time.sleep(0.01)
+        np.testing.assert_array_equal(raw, np.stack([LEFT, RIGHT]))
+    finally:
+        pads.close()
+
+
+def test_tactile_silent_pad_is_reported(tsf, tmp_path):
+    cfg = make_cfg(tmp_path, tsf.port)
+    cfg.tactile.stale_after_s = 0.1
+    pads = robot.TactilePads(cfg.tactile).connect()
+    try:
+        tsf.streaming = False
+        time.sleep(0.05)
+        with pytest.raises(robot.HardwareError, match=f"TSF-85 on {tsf.port} sent nothing"):
+            for _ in range(30):
+                pads.read_raw()
+                time.sleep(0.01)
+    finally:
+        pads.close()
+
+
+def test_missing_or_foreign_calibration_refuses_to_run(tsf, tmp_path):
+    cfg = make_cfg(tmp_path, tsf.port)
+    with pytest.raises(UserError, match="no tactile calibration.*calibrate-tactile"):
+        robot.RealEnv(cfg, arm=object(), gripper=object(), cameras=object(), keys=ScriptedKeys([]))
+    pads = robot.TactilePads(cfg.tactile).connect()
+    try:
+        robot.calibrate_tactile(cfg, tactile=pads, log=lambda m: None)
+    finally:
+        pads.close()
+    cfg.tactile.right_finger = 2
+    with pytest.raises(UserError, match="was recorded for pads"):
+        robot.TactileCalibration.load(cfg.tactile.calibration_file, cfg.tactile)
+
+
+# ---------------------------------------------------------------------------------------------
+# safety layer (pure) and the arm through an object with ur_rtde's method names
+# ---------------------------------------------------------------------------------------------
+def test_forward_kinematics_matches_ur_zero_pose():
+    a = robot.ArmConfig()
+    # UR e-Series 5/7.5 kg arm at q = 0: stretched along -x, the well-known (a2+a3, -(d4+d6), d1-d5).
+    p = robot.forward_kinematics(np.zeros(6), a.dh_a, a.dh_d, a.dh_alpha, 0.0)
+    np.testing.assert_allclose(p, [-0.8172, -0.2329, 0.0628], atol=1e-4)
+    p = robot.forward_kinematics(np.zeros(6), a.dh_a, a.dh_d, a.dh_alpha, 0.1)
+    np.testing.assert_allclose(p, [-0.8172, -0.3329, 0.0628], atol=1e-4)
+
+
+def test_safety_clips_joint_limits_and_rate():
+    cfg = robot.RobotConfig()
+    wide = {"tcp_box_min": (-5.0, -5.0, -5.0), "tcp_box_max": (5.0, 5.0, 5.0)}  # only the joint limits act
+    s = robot.SafetyLayer(robot.SafetyConfig(max_joint_step_rad=10.0, **wide), cfg.arm)
+    home = np.array(cfg.arm.home_q)
+    q, notes = s.filter(home, home + np.array([0, 3.0, 0, 0, 0, 0]))  # shoulder beyond joint_max = 0
+    assert q[1] == 0.0 and "joint limits" in notes
+    s = robot.SafetyLayer(robot.SafetyConfig(max_joint_step_rad=0.01), cfg.arm)
+    q, notes = s.filter(home, home + np.array([0.5, -0.003, 0, 0, 0, -0.2]))
+    np.testing.assert_allclose(q - home, [0.01, -0.003, 0, 0, 0, -0.01])
+    assert notes == ["rate limit"]
+    q, notes = s.filter(home, home + 0.001)
+    np.testing.assert_allclose(q, home + 0.001)
+    assert not notes
+
+
+def test_safety_keeps_tcp_in_box():
+    arm = robot.ArmConfig()
+    home = np.array(arm.home_q)
+    z_home = robot.SafetyLayer(robot.SafetyConfig(), arm).tcp(home)[2]
+    box = robot.SafetyConfig(tcp_box_min=(-0.8, -0.5, z_home - 0.01), max_joint_step_rad=0.2)
+    s = robot.SafetyLayer(box, arm)
+    down = home + np.array([0, 0.15, 0, 0, 0, 0])  # shoulder down -> TCP below the box floor
+    assert s.box_violation(down) > 0.01
+    q, notes = s.filter(home, down)
+    assert "tcp box" in notes and s.box_violation(q) <= 1e-6
+    assert 0 < q[1] - home[1] < 0.15  # moved part of the way, up to the floor
+    # Starting outside, a step back towards the box is allowed, a step further out is not.
+    q_out = home + np.array([0, 0.05, 0, 0, 0, 0])
+    assert s.box_violation(q_out) > 0
+    q, _ = s.filter(q_out, home)
+    np.testing.assert_allclose(q, home)
+    q, _ = s.filter(q_out, q_out + np.array([0, 0.05, 0, 0, 0, 0]))
+    assert s.box_violation(q) <= s.box_violation(q_out) + 1e-6
+
+
+def test_safety_overload_and_deadline():
+    s = robot.SafetyLayer(robot.SafetyConfig(tactile_overload=1.2, tcp_force_limit_n=30.0), robot.ArmConfig())
+    assert s.overload(np.zeros((2, 7, 4)), np.zeros(6)) is None
+    assert "TCP force 50.0 N" in s.overload(np.zeros((2, 7, 4)), np.array([30.0, 40.0, 0, 5.0, 5.0, 5.0]))
+    t = np.zeros((2, 7, 4))
+    t[0, 1, 3] = 1.3
+    assert "left pad taxel (row 1, col 3)" in s.overload(t, np.zeros(6))
+    assert s.late(0.2) and not s.late(0.05)
+
+
+# ---------------------------------------------------------------------------------------------
+# RealEnv with all three peers
+# ---------------------------------------------------------------------------------------------
+@pytest.fixture
+def cell(tsf, urcap, tmp_path):
+    """(cfg, env factory, FakeUR, URCapServer, FakeTSF85) with a calibrated pad set."""
+    cfg = make_cfg(tmp_path, tsf.port)
+    tsf.maps = np.full((2, 7, 4), 500, dtype=np.uint16)
+    pads = robot.TactilePads(cfg.tactile).connect()
+    pads.calibration = robot.calibrate_tactile(cfg, tactile=pads, log=lambda m: None)
+    ur = FakeUR(np.array(cfg.arm.home_q) + 0.1, cfg)
+    logs: list[str] = []
+    envs = []
+
+    def make(keys=None, **kw):
+        arm = robot.Arm(cfg.arm, cfg.control_hz, control=ur, receive=ur)
+        env = robot.RealEnv(cfg, arm=arm, gripper=gripper_for(urcap), tactile=pads,
+                            cameras=FakeCameras(cfg.image_size), keys=keys or ScriptedKeys([]), yes=True,
+                            log=logs.append, **kw)
+        envs.append(env)
+        return env
+
+    make.pads = pads
+    yield cfg, make, ur, urcap, tsf, logs
+    for env in envs:
+        env.close()
+    pads.close()
+
+
+def check_obs(obs: dict, cfg: robot.RobotConfig) -> None:
+    """The same shape and unit checks as for sim.Env observations."""
+    H, W = cfg.image_size
+    assert set(obs) == {"images", "state", "tactile", "instruction"}
+    assert obs["images"].shape == (2, 3, H, W) and obs["images"].dtype == np.uint8
+    assert obs["state"].shape == (7,) and obs["state"].dtype == np.float32 and np.isfinite(obs["state"]).all()
+    assert 0.0 <= obs["state"][6] <= 1.0
+    assert (np.abs(obs["state"][:6]) <= 2 * np.pi).all()  # radians
+    assert obs["tactile"].shape == (2, 7, 4) and obs["tactile"].dtype == np.float32
+    assert obs["tactile"].min() >= 0.0 and obs["tactile"].max() <= 1.0
+    assert isinstance(obs["instruction"], str) and obs["instruction"]
+
+
+def test_realenv_obs_match_sim_interface(cell):
+    cfg, make, ur, urcap, tsf, logs = cell
+    env = make(keys=ScriptedKeys([""], marks={5: "s"}))
+    obs, info = env.reset(seed=3)
+    check_obs(obs, cfg)
+    assert info == {"success": False, "seed": 3}
+    np.testing.assert_allclose(obs["state"][:6], cfg.arm.home_q, atol=1e-6)  # homed through the rate limit
+    assert urcap.reg["ACT"] == 1 and urcap.reg["PRE"] == 0  # activated and opened
+    home = np.array(cfg.arm.home_q)
+    for t in range(10):
+        obs, reward, terminated, truncated, info = env.step(np.concatenate([home + 0.01, [1.0]]))
+        check_obs(obs, cfg)
+        if terminated:
+            break
+    assert terminated and info["success"] and t == 4  # the operator's 's' ended it
+    assert urcap.reg["PRE"] == 255
+    servo = [c for c in ur.calls if c[0] == "servoJ"][-1]
+    assert servo[2:] == (1.0 / cfg.control_hz, cfg.arm.servo_lookahead_s, cfg.arm.servo_gain)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros(7))
+
+
+def test_realenv_rejects_bad_actions(cell):
+    cfg, make, *_ = cell
+    env = make()
+    env.reset()
+    with pytest.raises(ValueError):
+        env.step(np.zeros(6))
+    with pytest.raises(ValueError):
+        env.step(np.array([0, 0, 0, 0, 0, np.nan, 0]))
+
+
+def test_realenv_rate_limits_and_truncates(cell):
+    cfg, make, ur, *_ = cell
+    cfg.max_steps = 3
+    env = make(keys=ScriptedKeys(["", "y"]))
+    obs, _ = env.reset()
+    target = np.concatenate([obs["state"][:6] + 1.0, [0.0]])
+    for _ in range(3):
+        q_before = obs["state"][:6]
+        obs, _, terminated, truncated, info = env.step(target)
+        np.testing.assert_allclose(obs["state"][:6] - q_before, cfg.safety.max_joint_step_rad, atol=1e-5)
+        assert "rate limit" in info["limits"]
+    assert truncated and not terminated and info["success"]  # the operator answered 'y'
+
+
+def test_realenv_holds_on_missed_deadline(cell):
+    cfg, make, ur, urcap, tsf, logs = cell
+    env = make()
+    obs, _ = env.reset()
+    time.sleep(cfg.safety.action_deadline_s * 2)
+    obs2, _, terminated, _, info = env.step(np.concatenate([obs["state"][:6] + 0.03, [1.0]]))
+    assert info["deadline_missed"] and not terminated
+    np.testing.assert_allclose(obs2["state"][:6], obs["state"][:6], atol=1e-6)  # held
+    assert urcap.reg["PRE"] == 0  # the gripper did not follow the stale action either
+    assert any("holding position" in m for m in logs)
+    obs3, _, _, _, info = env.step(np.concatenate([obs["state"][:6] + 0.03, [1.0]]))  # in time: executed
+    assert not info["deadline_missed"]
+    np.testing.assert_allclose(obs3["state"][:6], obs["state"][:6] + 0.03, atol=1e-5)
+
+
+def test_realenv_force_and_tactile_overload_stop(cell):
+    cfg, make, ur, urcap, tsf, logs = cell
+    env = make()
+    obs, _ = env.reset()
+    ur.force[:] = [0, 0, 80.0, 0, 0, 0]
+    _, _, terminated, _, info = env.step(np.concatenate([obs["state"][:6], [0.0]]))
+    assert terminated and "TCP force 80.0 N" in info["stop_reason"]
+    assert ur.names()[-1] == "servoStop" and "stopScript" not in ur.names()
+    ur.force[:] = 0
+    obs, _ = env.reset()  # the script still runs: the next episode can start
+    maps = np.full((2, 7, 4), 500, dtype=np.uint16)
+    maps[1, 2, 2] = 500 + 4000  # 2.0 normalized > tactile_overload 1.5
+    tsf.maps = maps
+    time.sleep(0.03)
+    _, _, terminated, _, info = env.step(np.concatenate([obs["state"][:6], [0.0]]))
+    assert terminated and "tactile overload: right pad taxel (row 2, col 2)" in info["stop_reason"]
+
+
+@pytest.mark.parametrize("error", [RuntimeError("RTDE link lost"), KeyboardInterrupt()])
+def test_realenv_stops_on_exception(cell, error):
+    cfg, make, ur, urcap, tsf, logs = cell
+    env = make()
+    obs, _ = env.reset()
+    ur.fail = error
+    with pytest.raises(type(error)):
+        env.step(np.concatenate([obs["state"][:6], [0.0]]))
+    assert ur.names()[-2:] == ["servoStop", "stopScript"]
+    assert not any(r.startswith("SET ACT 0") for r in urcap.requests[-5:])  # gripper left as it is
+    assert any("stopped the arm (servoStop, stopScript)" in m for m in logs)
+    with pytest.raises(UserError, match="stopped"):
+        env.reset()
+
+
+def test_realenv_dry_run_sends_no_motion(cell):
+    cfg, make, ur, urcap, tsf, logs = cell
+    env = make(dry_run=True)
+    obs, _ = env.reset()
+    obs, *_ = env.step(np.concatenate([obs["state"][:6] + 0.01, [1.0]]))
+    assert "servoJ" not in ur.names() and urcap.reg["PRE"] == 0
+    assert any(m.startswith("dry run: would servoJ") and "gripper POS 255" in m for m in logs)
+
+
+def test_realenv_asks_before_first_motion(cell, tmp_path):
+    cfg, make, ur, urcap, tsf, logs = cell
+    keys = ScriptedKeys(["no"])
+    env = make(keys=keys)
+    env._confirmed = False  # as without --yes
+    with pytest.raises(UserError, match="not confirmed"):
+        env.reset()
+    assert "servoJ" not in ur.names() and "Type 'yes'" in keys.prompts[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# recording and robot-check
+# ---------------------------------------------------------------------------------------------
+def _record(cell, keys, saved: dict, mode="freedrive", episodes=1) -> list[Path]:
+    cfg, make, ur, urcap, tsf, logs = cell
+    arm = robot.Arm(cfg.arm, cfg.control_hz, control=ur, receive=ur)
+    return robot.record_demos(cfg, "peg", episodes, Path(cfg.tactile.calibration_file).parent / "demos", mode=mode,
+                              yes=True, arm=arm, gripper=gripper_for(urcap), tactile=make.pads,
+                              cameras=FakeCameras(cfg.image_size), keys=keys, save=saved.__setitem__, log=logs.append)
+
+
+def test_record_demos_freedrive_episode_format(cell):
+    cfg, make, ur, *_ = cell
+    ur.drive = np.full(6, 0.002)
+    saved: dict = {}
+    paths = _record(cell, ScriptedKeys([""], marks={3: "c", 8: "s"}), saved)
+    assert len(paths) == 1 and paths[0].name == "peg_000000.npz"
+    ep = saved[paths[0]]
+    T = len(ep["actions"])
+    H, W = cfg.image_size
+    assert T == 7
+    assert ep["images"].shape == (T, 2, 3, H, W) and ep["images"].dtype == np.uint8
+    assert ep["state"].shape == (T, 7) and ep["state"].dtype == np.float32
+    assert ep["actions"].shape == (T, 7) and ep["actions"].dtype == np.float32
+    assert ep["tactile"].shape == (T, 2, 7, 4) and ep["tactile"].dtype == np.float32
+    assert (ep["task"], ep["env"], ep["success"], ep["interrupted"], ep["seed"]) == ("peg", "real", True, False, 0)
+    assert ep["instruction"] == cfg.instructions["peg"]
+    # action_t = the joint position measured at t + 1 (freedrive) and the gripper's next opening
+    np.testing.assert_allclose(ep["actions"][:-1, :6], ep["state"][1:, :6], atol=1e-6)
+    assert ep["actions"][:, 6].max() > 0  # the operator closed the gripper with 'c'
+    assert ur.names().count("teachMode") == 1 and ur.names().count("endTeachMode") == 1
+
+
+def test_record_demos_external_uses_commanded_positions(cell):
+    cfg, make, ur, *_ = cell
+    saved: dict = {}
+    paths = _record(cell, ScriptedKeys([""], marks={4: "f"}), saved, mode="external")
+    ep = saved[paths[0]]
+    assert not ep["success"] and "teachMode" not in ur.names()
+    np.testing.assert_allclose(ep["actions"][:, :6], ep["state"][:, :6] + 0.001, atol=1e-6)  # getTargetQ
+
+
+def test_record_demos_interrupt_saves_interrupted_episode(cell):
+    cfg, make, ur, urcap, tsf, logs = cell
+    ur.fail, ur.fail_after = KeyboardInterrupt(), 6
+    saved: dict = {}
+    with pytest.raises(KeyboardInterrupt):
+        _record(cell, ScriptedKeys([""]), saved)
+    (ep,) = saved.values()
+    assert ep["interrupted"] and not ep["success"] and len(ep["actions"]) == 5  # 6 frames -> 5 (obs, action) pairs
+    assert any("as interrupted" in m and "servoStop, stopScript" in m for m in logs)
+    assert "stopScript" in ur.names() and ur.names().count("endTeachMode") == 1
+
+
+def test_record_demos_files_are_training_format(cell, tmp_path):
+    """Through data.save_episode: failures are written but only successes count and get indexed."""
+    data = pytest.importorskip("data")
+    cfg, make, ur, urcap, tsf, logs = cell
+    out = tmp_path / "real"
+    arm = robot.Arm(cfg.arm, cfg.control_hz, control=ur, receive=ur)
+    keys = ScriptedKeys(["", "", ""], marks={3: "f", 6: "s"})  # episode 0 fails, episode 1 succeeds
+    paths = robot.record_demos(cfg, "peg", 1, out, mode="external", arm=arm, gripper=gripper_for(urcap),
+                               tactile=make.pads, cameras=FakeCameras(cfg.image_size), keys=keys, log=logs.append)
+    assert [p.name for p in paths] == ["peg_000000.npz", "peg_000001.npz"]
+    ep = data.load_episode(paths[1])
+    assert ep["success"] and ep["env"] == "real" and ep["images"].shape[1:] == (2, 3, *cfg.image_size)
+    meta = data.index_folder(out, env="real", fps=cfg.control_hz)
+    assert [e["file"] for e in meta["episodes"]] == ["peg_000001.npz"]
+    # Resuming with the target already met records nothing more.
+    assert robot.record_demos(cfg, "peg", 1, out, mode="external", arm=arm, gripper=gripper_for(urcap),
+                              tactile=make.pads, cameras=FakeCameras(cfg.image_size), keys=ScriptedKeys([]),
+                              log=logs.append) == []
+
+
+def test_instructions_match_the_simulator():
+    sim = pytest.importorskip("sim")
+    assert robot.RobotConfig().instructions == sim.INSTRUCTIONS
+
+
+def test_tactile_flips_orient_pads(tsf, tmp_path):
+    cfg = make_cfg(tmp_path, tsf.port)
+    cfg.tactile.flip_rows, cfg.tactile.flip_cols = (True, False), (False, True)
+    pads = robot.TactilePads(cfg.tactile).connect()
+    try:
+        raw = pads.read_raw()
+        np.testing.assert_array_equal(raw[0], LEFT[::-1])
+        np.testing.assert_array_equal(raw[1], RIGHT[:, ::-1])
+    finally:
+        pads.close()
+
+
+def test_robot_check_reports_every_part(cell):
+    cfg, make, ur, urcap, tsf, logs = cell
+    env = make()
+    rows = robot.robot_check(cfg, arm=env.arm, gripper=gripper_for(urcap), tactile=env.tactile,
+                             cameras=FakeCameras(cfg.image_size), log=logs.append)
+    assert [r["part"] for r in rows] == ["arm", "gripper", "tactile", "cameras"]
+    assert all(r["status"] == "ok" for r in rows)
+    assert "kinematics vs controller TCP 0 mm" in rows[0]["detail"]
+    assert "STA=3" in rows[1]["detail"] and "left 7x4" in rows[2]["detail"]
+    assert "servoJ" not in ur.names()  # nothing moved
+
+
+def test_robot_check_unreachable_parts_fail_fast(tmp_path):
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    cfg = make_cfg(tmp_path, str(tmp_path / "no-such-tty"))
+    cfg.arm.ip = "127.0.0.1"
+    cfg.gripper = robot.GripperConfig(port=port, timeout_s=0.3)
+    t0 = time.monotonic()
+    with pytest.raises(UserError) as e:
+        robot.robot_check(cfg, log=lambda m: None)
+    assert time.monotonic() - t0 < 5
+    msg = str(e.value)
+    assert "arm at 127.0.0.1:30004" in msg and f"gripper at 127.0.0.1:{port}" in msg and "no-such-tty" in msg
+
+
+def test_config_yaml_loads_and_rejects_unknown_keys(tmp_path):
+    cfg = robot.load_robot_config(Path(__file__).parent.parent / "configs" / "robot.yaml")
+    assert cfg.control_hz == 60.0 and cfg.gripper.port == 63352
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("arm:\n  ipp: 1.2.3.4\n")
+    with pytest.raises(UserError, match="unknown config key 'arm.ipp'"):
+        robot.load_robot_config(bad)
+    bad.write_text("safety:\n  action_deadline_s: 2.0\n")
+    with pytest.raises(UserError, match="watchdog"):
+        robot.load_robot_config(bad)
+
+
+def test_resize_image_crops_centre_and_resizes():
+    img = np.zeros((480, 640, 3), dtype=np.uint8)
+    img[:, :80] = 255  # cropped away by a square centre crop (columns 80..560 remain)
+    img[:, 560:] = 255
+    out = robot.resize_image(img, (96, 96))
+    assert out.shape == (3, 96, 96) and out.dtype == np.uint8 and out.max() == 0
+    flat = np.full((480, 640, 3), 77, dtype=np.uint8)
+    assert (robot.resize_image(flat, (32, 40)) == 77).all()
