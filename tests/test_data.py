@@ -330,6 +330,16 @@ def test_read_metadata_missing_or_empty_folder(tmp_path):
         data.read_metadata(tmp_path)
 
 
+def test_index_folder_lists_only_whole_successful_demonstrations(tmp_path):
+    for i, (success, interrupted) in enumerate([(True, False), (False, False), (False, True), (True, False)]):
+        ep = make_episode(T=4 + i, seed=i, task="cap")
+        ep.update(success=success, interrupted=interrupted, env="real")
+        data.save_episode(tmp_path / f"cap_real_{i:04d}.npz", ep)
+    meta = data.index_folder(tmp_path, env="real", fps=30.0)
+    assert [e["file"] for e in data.read_metadata(tmp_path)["episodes"]] == ["cap_real_0000.npz", "cap_real_0003.npz"]
+    assert (meta["fps"], meta["image_size"], meta["n_cams"], meta["env"]) == (30.0, IMG, 2, "real")
+
+
 def test_split_is_by_episode_stratified_and_seeded(collected):
     meta = data.read_metadata(collected)
     tr, va = data.split_episodes(meta, val_fraction=0.34, seed=0)
