@@ -858,7 +858,9 @@ class RealEnv:
     Parts not passed in are connected from `cfg`. dry_run: read every sensor, send no motion, print
     what would be commanded (the arm is opened read-only). yes: skip the confirmation before the
     first motion. The operator ends an episode with `s` (success) or `f` (failure); at truncation
-    they are asked. info carries "success", and "stop_reason" when a safety stop ended the episode.
+    they are asked. info carries sim.Env's keys (success, failed, clipped, clipped_total, steps)
+    plus deadline_missed, limits (the safety limits that changed this step's target), commanded
+    (the joint target sent) and stop_reason when a safety stop ended the episode. reward = success.
     """
 
     def __init__(self, cfg: RobotConfig, task: str = "peg", *, arm: Arm | None = None, gripper: Gripper | None = None,
@@ -872,7 +874,8 @@ class RealEnv:
         self.safety = SafetyLayer(cfg.safety, cfg.arm)
         self.keys = keys or OperatorKeys(out=log)
         self._confirmed = yes or dry_run
-        self._steps, self._done, self._stopped, self._obs_time = 0, True, False, 0.0
+        self.max_steps = cfg.max_steps  # as sim.Env.max_steps
+        self._steps, self._done, self._stopped, self._obs_time, self._clipped_total = 0, True, False, 0.0, 0
         self._owned: list[Any] = []  # parts connected here; parts passed in belong to the caller
         try:
             # The calibration is checked first: refusing to run costs nothing when nothing is connected yet.
@@ -913,8 +916,13 @@ class RealEnv:
                 raise UserError("motion was not confirmed; rerun and type 'yes' at the prompt (or pass --yes).")
             self._confirmed = True
 
-    def _command(self, q_safe: np.ndarray, gripper: float | None) -> None:
-        """Send one period's commands (printed instead in a dry run), paced to control_hz."""
+    def _command(self, q_safe: np.ndarray, gripper: float | None, observe: bool = False) -> Any:
+        """One control period: send the commands (printed instead in a dry run), optionally read every
+        sensor, then wait for the period's end; returns `_observe()`'s result when observe is set.
+
+        The sensors are read inside the period, right after the command: a camera frame takes up to
+        one frame time to arrive, so reading after the period would halve the 60 Hz rate.
+        """
         t0 = self.arm.init_period()
         if self.dry_run:
             grip = "" if gripper is None else f" gripper POS {self.gripper.command_to_pos(gripper)}"
@@ -923,7 +931,9 @@ class RealEnv:
             self.arm.servo(q_safe)
             if gripper is not None:
                 self.gripper.move(gripper)
+        result = self._observe() if observe else None
         self.arm.wait_period(t0)
+        return result
 
     def _go_home(self) -> None:
         """Servo to cfg.arm.home_q through the safety layer (rate-limited), then open the gripper."""
@@ -965,7 +975,7 @@ class RealEnv:
         except BaseException as e:
             self.emergency_stop(type(e).__name__ if not str(e) else str(e))
             raise
-        self._steps, self._done = 0, False
+        self._steps, self._done, self._clipped_total = 0, False, 0
         self._obs_time = time.monotonic()
         return obs, {"success": False, "seed": seed}
 
@@ -991,8 +1001,7 @@ class RealEnv:
                 q_safe, info["limits"] = self.safety.filter(q_now, a[:6])
                 gripper = float(a[6])
             self._confirm(f"first policy target {np.round(q_safe, 3).tolist()}")
-            self._command(q_safe, gripper)
-            obs, tactile = self._observe()
+            obs, tactile = self._command(q_safe, gripper, observe=True)
             info["commanded"] = q_safe.tolist()
             self._steps += 1
             reason = self.safety.overload(tactile, self.arm.tcp_force())
@@ -1017,8 +1026,12 @@ class RealEnv:
             self.emergency_stop(str(e) or type(e).__name__)
             raise
         self._done = terminated or truncated
+        # The keys sim.Env reports too, so the same rollout and result code reads both.
+        self._clipped_total += len(info["limits"])
+        info.update(failed=bool(terminated and not info["success"]), clipped=len(info["limits"]),
+                    clipped_total=self._clipped_total, steps=self._steps)
         self._obs_time = time.monotonic()
-        return obs, 0.0, terminated, truncated, info
+        return obs, float(info["success"]), terminated, truncated, info
 
     def close(self) -> None:
         """Stop the arm and release the parts connected here (the gripper keeps its position)."""

@@ -661,7 +661,8 @@ def test_realenv_obs_match_sim_interface(cell):
         check_obs(obs, cfg)
         if terminated:
             break
-    assert terminated and info["success"] and t == 4  # the operator's 's' ended it
+    assert terminated and info["success"] and t == 4 and reward == 1.0  # the operator's 's' ended it
+    assert not info["failed"] and info["steps"] == 5 and isinstance(info["clipped_total"], int)
     assert urcap.reg["PRE"] == 255
     servo = [c for c in ur.calls if c[0] == "servoJ"][-1]
     assert servo[2:] == (1.0 / cfg.control_hz, cfg.arm.servo_lookahead_s, cfg.arm.servo_gain)
@@ -714,7 +715,7 @@ def test_realenv_force_and_tactile_overload_stop(cell):
     obs, _ = env.reset()
     ur.force[:] = [0, 0, 80.0, 0, 0, 0]
     _, _, terminated, _, info = env.step(np.concatenate([obs["state"][:6], [0.0]]))
-    assert terminated and "TCP force 80.0 N" in info["stop_reason"]
+    assert terminated and info["failed"] and "TCP force 80.0 N" in info["stop_reason"]
     assert ur.names()[-1] == "servoStop" and "stopScript" not in ur.names()
     ur.force[:] = 0
     obs, _ = env.reset()  # the script still runs: the next episode can start
@@ -899,3 +900,47 @@ def test_resize_image_crops_centre_and_resizes():
     assert out.shape == (3, 96, 96) and out.dtype == np.uint8 and out.max() == 0
     flat = np.full((480, 640, 3), 77, dtype=np.uint8)
     assert (robot.resize_image(flat, (32, 40)) == 77).all()
+
+
+def test_operator_keys_never_block_the_loop():
+    r, w = os.pipe()
+    with os.fdopen(r) as stream, os.fdopen(w, "w") as writer:
+        keys = robot.OperatorKeys(stream, out=lambda m: None)
+        assert keys.poll() is None  # nothing typed: returns at once
+        writer.write("S\nyes\n")
+        writer.flush()
+        kicks = []
+        wait_until(lambda: keys._lines.qsize() == 2)
+        assert keys.poll() == "s"
+        assert keys.wait_line("?", keepalive=lambda: kicks.append(1)) == "yes"
+        writer.close()
+        with pytest.raises(UserError, match="standard input closed"):
+            keys.wait_line("?")
+
+
+def test_hung_library_connect_is_bounded():
+    t0 = time.monotonic()
+    with pytest.raises(robot.HardwareError, match="did not finish within 0.2 s"):
+        robot._call_with_timeout(lambda: time.sleep(5), 0.2, "arm: RTDE receive connection to 10.0.0.1")
+    assert time.monotonic() - t0 < 1.0
+    with pytest.raises(robot.HardwareError, match="failed \\(boom\\)"):
+        robot._call_with_timeout(lambda: (_ for _ in ()).throw(RuntimeError("boom")), 1.0, "arm: RTDE")
+
+
+def test_pipeline_rollout_runs_on_realenv(cell):
+    """The rollout code used in simulation drives RealEnv unchanged."""
+    pipeline = pytest.importorskip("pipeline")
+    cfg, make, ur, urcap, tsf, logs = cell
+    cfg.max_steps = 4
+
+    class Reach:  # duck-typed like pipeline.Policy: reset(seed), act(obs) -> action [7]
+        def reset(self, seed):
+            pass
+
+        def act(self, obs):
+            return np.concatenate([obs["state"][:6] + 0.02, [0.5]])
+
+    env = make(keys=ScriptedKeys(["", "n"]))
+    res = pipeline.rollout(env, Reach(), seed=7)
+    assert res["steps"] == 4 and not res["success"] and res["tactile"].shape == (5, 2, 7, 4)
+    assert urcap.reg["PRE"] == 128
