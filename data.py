@@ -744,7 +744,7 @@ def build_cache(files: Sequence[Path], cache_dir: Path) -> Path:
     """Decompress `files` once into `cache_dir/<key>/` (atomic: built in a temporary folder, then renamed).
 
     Layout: images.u8 (raw uint8 rows [N, V, C, H, W]), state.npy [N, S], actions.npy [N, A],
-    tactile.npy [N, P, 7, 4] (raw, not normalized) and manifest.json (episode starts, lengths, tasks,
+    tactile.npy [N, P, 7, 4] (raw, not normalized) and manifest.json (files, episode lengths, tasks,
     instructions, image shape). Caches of file sets that changed since are deleted.
     """
     files = [Path(f) for f in files]
@@ -792,9 +792,14 @@ def build_cache(files: Sequence[Path], cache_dir: Path) -> Path:
 
 
 def _prune_stale(cache_dir: Path) -> None:
-    """Delete caches whose episode files changed or disappeared (their key no longer matches)."""
+    """Delete caches whose episode files changed or disappeared (their key no longer matches), and
+    half-built ones older than a day (a build killed with SIGKILL)."""
     for d in cache_dir.iterdir():
-        if d.name.startswith(".") or not (d / "manifest.json").is_file():
+        if d.name.startswith(".build-"):
+            if time.time() - d.stat().st_mtime > 86400:
+                shutil.rmtree(d, ignore_errors=True)
+            continue
+        if not (d / "manifest.json").is_file():
             continue
         try:
             files = [Path(f) for f in json.loads((d / "manifest.json").read_text())["files"]]
