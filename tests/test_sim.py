@@ -1,0 +1,289 @@
+"""Tests of the simulated cell (sim.py): kinematics, tactile pads, determinism, tasks, bad input.
+
+Run: `.venv/bin/python -m pytest tests/test_sim.py -q` (about a minute on 2 cores; images only where checked).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pybullet as pb
+import pytest
+
+import sim
+
+
+def hold_action(env: sim.Env) -> np.ndarray:
+    """The action that keeps the current targets: the 'do nothing' policy."""
+    return np.append(env.q_target, env.grip_cmd)
+
+
+def run(env: sim.Env, policy, seed: int) -> dict:
+    return sim.run_episode(env, policy, seed)
+
+
+# -- kinematics -------------------------------------------------------------------------------
+def test_tool0_matches_ur_dh_kinematics():
+    """tool0 of the built arm sits where the UR DH chain puts it, at q = 0 and at random joint angles."""
+    env = sim.Env("peg", render=False)
+    env.reset(seed=0)
+    cid, robot = env.cid, env.robot
+    # UR5e/UR7e at q = 0: tool0 at (a2 + a3, -(d4 + d6), d1 - d5), tool z along -y of the base
+    expected0 = np.array([-0.425 - 0.3922, -(0.1333 + 0.0996), 0.1625 - 0.0997])
+    rng = np.random.default_rng(0)
+    for q in [np.zeros(6)] + [rng.uniform(-math.pi, math.pi, 6) for _ in range(5)]:
+        for j, qi in zip(env.arm_joints, q):
+            pb.resetJointState(robot, j, qi, physicsClientId=cid)
+        st = pb.getLinkState(robot, env.tool0, computeForwardKinematics=True, physicsClientId=cid)
+        T = sim.ur_fk(q)[-1]
+        np.testing.assert_allclose(st[4], T[:3, 3], atol=1e-6)
+        np.testing.assert_allclose(np.array(pb.getMatrixFromQuaternion(st[5])).reshape(3, 3), T[:3, :3], atol=1e-6)
+        if not q.any():
+            np.testing.assert_allclose(T[:3, 3], expected0, atol=1e-9)
+    env.close()
+
+
+def test_ik_reaches_target_pose():
+    q = sim.ur_ik(np.array([0.5, 0.05, 0.1]), sim.down_rotation(0.3), sim.HOME_Q, iters=100)
+    T = sim.ur_fk(q)[-1]
+    tcp = T[:3, 3] + T[:3, 2] * sim.TCP_OFFSET
+    np.testing.assert_allclose(tcp, [0.5, 0.05, 0.1], atol=1e-5)
+    np.testing.assert_allclose(T[:3, :3], sim.down_rotation(0.3), atol=1e-5)
+
+
+# -- observations -----------------------------------------------------------------------------
+def test_observation_layout_and_render_flag():
+    env = sim.Env("chip", image_size=32, render=True)
+    obs, info = env.reset(seed=3)
+    assert obs["images"].shape == (2, 3, 32, 32) and obs["images"].dtype == np.uint8
+    assert obs["images"].std() > 5  # a real picture, not a blank buffer
+    assert obs["state"].shape == (7,) and obs["state"].dtype == np.float32
+    assert obs["tactile"].shape == (2, 7, 4) and obs["tactile"].dtype == np.float32
+    assert obs["instruction"] == env.instruction and isinstance(env.instruction, str)
+    assert env.fps == 60 and env.max_steps <= 600 and info["success"] is False
+    assert 0.0 <= obs["state"][6] <= 1.0
+    env.close()
+    env = sim.Env("chip", render=False)
+    obs, _ = env.reset(seed=3)
+    assert "images" not in obs
+    env.close()
+
+
+def test_low_light_darkens_images():
+    imgs = {}
+    for cond in ("normal", "low_light"):
+        env = sim.Env("cap", condition=cond, image_size=32)
+        imgs[cond] = env.reset(seed=1)[0]["images"].astype(float)
+        env.close()
+    assert imgs["low_light"].mean() < 0.5 * imgs["normal"].mean()
+
+
+def test_clutter_adds_objects():
+    counts = {}
+    for cond in ("normal", "clutter"):
+        env = sim.Env("wipe", condition=cond, render=False)
+        env.reset(seed=2)
+        counts[cond] = pb.getNumBodies(physicsClientId=env.cid)
+        env.close()
+    assert 3 <= counts["clutter"] - counts["normal"] <= 6
+
+
+# -- tactile pads -----------------------------------------------------------------------------
+def test_taxels_zero_before_contact():
+    env = sim.Env("chip", render=False)
+    obs, _ = env.reset(seed=0)
+    expert = sim.Expert(env, "oracle")
+    for _ in range(60):  # approaching in free space, gripper open
+        assert np.all(obs["tactile"] == 0.0)
+        obs, *_ = env.step(expert.act(obs))
+    env.close()
+
+
+def test_grasp_lights_both_pads_and_grows_with_squeeze():
+    """The held peg: a target just past contact squeezes gently, far past it squeezes hard."""
+    totals = []
+    for grip in (0.80, 0.95):
+        env = sim.Env("peg", render=False)
+        env.reset(seed=0)
+        a = hold_action(env)
+        a[6] = grip
+        for _ in range(30):
+            obs, *_ = env.step(a)
+        tac = obs["tactile"]
+        assert tac[0].sum() > 0.1 and tac[1].sum() > 0.1
+        assert abs(tac[0].sum() - tac[1].sum()) < 0.1 * tac.sum()
+        totals.append(float(tac.sum()))
+        env.close()
+    assert totals[1] > 2.5 * totals[0]
+    # readings times full scale add up to the motor's squeeze (k per mm past contact), within 30 %
+    k, fs = sim.SimConfig().grip_stiffness, sim.SimConfig().taxel_full_scale
+    expected = k * (0.95 * 0.0425 - (0.0425 - 0.01))
+    assert abs(totals[1] / 2 * fs - expected) < 0.3 * expected
+
+
+def test_grasp_near_the_tip_lights_tip_rows_only():
+    """The chip is grasped with the fingertips 1.5 mm above the table: only the tip rows touch it."""
+    env = sim.Env("chip", render=False)
+    obs, _ = env.reset(seed=1)
+    expert = sim.Expert(env, "oracle")
+    for _ in range(200):
+        obs, *_ = env.step(expert.act(obs))
+        if min(obs["tactile"][0].sum(), obs["tactile"][1].sum()) * 2.0 > 0.5:
+            break
+    for _ in range(3):
+        obs, *_ = env.step(expert.act(obs))
+    tac = obs["tactile"]  # [2, 7, 4], row 6 = fingertip
+    assert tac[:, 5:].sum() > 0.1
+    assert tac[:, :3].sum() == 0.0
+    env.close()
+
+
+def test_push_along_closing_axis_unbalances_pads():
+    env = sim.Env("peg", render=False)
+    env.reset(seed=0)
+    a = hold_action(env)
+    for _ in range(10):
+        obs, *_ = env.step(a)
+    fs = env.cfg.taxel_full_scale
+    base = (obs["tactile"][0].sum() - obs["tactile"][1].sum()) * fs
+    peg = env.task.peg
+    for _ in range(40):  # 4 N on the peg toward +y, the left finger's side
+        pos = pb.getBasePositionAndOrientation(peg, physicsClientId=env.cid)[0]
+        pb.applyExternalForce(peg, -1, (0, 4.0, 0), pos, pb.WORLD_FRAME, physicsClientId=env.cid)
+        pb.stepSimulation(physicsClientId=env.cid)
+    tac = env.pads.read(None)
+    left, right = tac[0].sum() * fs, tac[1].sum() * fs
+    assert abs(base) < 0.5
+    assert 3.0 < left - right < 5.0
+
+
+def test_wiping_pushes_eraser_into_right_pad():
+    """Pressing the board along the closing axis: the pad imbalance equals the press force."""
+    env = sim.Env("wipe", render=False)
+    obs, _ = env.reset(seed=0)
+    expert = sim.Expert(env, "oracle")
+    for _ in range(300):
+        obs, _, term, _, info = env.step(expert.act(obs))
+        if getattr(env.task, "press_force", 0.0) > 2.0 or term:
+            break
+    fs = env.cfg.taxel_full_scale
+    imb = (obs["tactile"][1].sum() - obs["tactile"][0].sum()) * fs
+    assert env.task.press_force > 2.0
+    assert abs(imb - env.task.press_force) < 0.3 * env.task.press_force
+    env.close()
+
+
+# -- determinism ------------------------------------------------------------------------------
+def test_same_seed_bit_identical_for_100_steps():
+    def rollout(seed):
+        env = sim.Env("chip", condition="clutter", image_size=32, tactile_noise=0.01)
+        obs, _ = env.reset(seed=seed)
+        expert = sim.Expert(env, "oracle")
+        out = []
+        for _ in range(100):
+            obs, *_ = env.step(expert.act(obs))
+            out.append((obs["images"].copy(), obs["state"].copy(), obs["tactile"].copy()))
+        env.close()
+        return out
+
+    a, b, c = rollout(5), rollout(5), rollout(6)
+    for (ia, sa, ta), (ib, sb, tb) in zip(a, b):
+        assert np.array_equal(ia, ib) and np.array_equal(sa, sb) and np.array_equal(ta, tb)
+    assert not all(np.array_equal(x[1], y[1]) for x, y in zip(a, c))
+
+
+def test_reset_reuses_env_deterministically():
+    env = sim.Env("cap", render=False)
+    first = env.reset(seed=4)[0]["state"]
+    env.reset(seed=9)
+    again = env.reset(seed=4)[0]["state"]
+    assert np.array_equal(first, again)
+    env.close()
+
+
+# -- tasks ------------------------------------------------------------------------------------
+@pytest.mark.parametrize("task", sim.TASKS)
+def test_oracle_succeeds_and_doing_nothing_fails(task):
+    env = sim.Env(task, render=False)
+    expert = sim.Expert(env, "oracle")
+    for seed in (0, 1):
+        expert.reset()
+        res = run(env, expert.act, seed)
+        assert res["success"], (task, seed, res)
+        assert res["steps"] <= env.max_steps
+    res = run(env, lambda obs: hold_action(env), 0)
+    assert not res["success"] and res["steps"] == env.max_steps
+    env.close()
+
+
+HARD = {  # hidden variable pinned far from its nominal value: nominal must fail, touch must still succeed
+    "peg": {"peg_offset_range": (0.0035, 0.004)},
+    "chip": {"chip_mass_range": (0.2, 0.25)},
+    "cap": {"cap_turns_range": (1.1, 1.2)},
+    "wipe": {"wipe_stiffness_range": (3500.0, 4000.0)},
+}
+
+
+@pytest.mark.parametrize("task", sim.TASKS)
+def test_hidden_variable_decides_and_touch_reveals_it(task):
+    cfg = dataclasses.replace(sim.SimConfig(), **HARD[task])
+    env = sim.Env(task, render=False, config=cfg)
+    outcome = {}
+    for mode in ("nominal", "tactile"):
+        outcome[mode] = run(env, sim.Expert(env, mode).act, 3)["success"]
+    assert outcome == {"nominal": False, "tactile": True}
+    env.close()
+
+
+def test_hidden_variables_vary_with_seed_and_stay_in_range():
+    cfg = sim.SimConfig()
+    env = sim.Env("peg", render=False)
+    offsets = []
+    for s in range(6):
+        env.reset(seed=s)
+        offsets.append(env.task.hidden["hole_offset_y"])
+    env.close()
+    assert len(set(offsets)) == 6
+    assert all(cfg.peg_offset_range[0] <= abs(o) <= cfg.peg_offset_range[1] for o in offsets)
+
+
+# -- bad input --------------------------------------------------------------------------------
+def test_unknown_names_raise_naming_valid_ones():
+    with pytest.raises(ValueError, match="peg, chip, cap, wipe"):
+        sim.Env("stack")
+    with pytest.raises(ValueError, match="normal, low_light, clutter"):
+        sim.Env("peg", condition="foggy")
+    env = sim.Env("peg", render=False)
+    with pytest.raises(ValueError, match="oracle, nominal, tactile"):
+        sim.Expert(env, "human")
+    env.close()
+    with pytest.raises(ValueError, match="must be a multiple"):
+        sim.SimConfig(control_hz=70)
+
+
+def test_bad_actions_raise_and_leave_state_untouched():
+    env = sim.Env("peg", render=False)
+    obs, _ = env.reset(seed=0)
+    before = (env.joint_state().copy(), env.steps, pb.getBasePositionAndOrientation(env.task.peg, physicsClientId=env.cid))
+    good = hold_action(env)
+    for bad in (good[:6], np.append(good, 0.0), np.where(np.arange(7) == 2, np.nan, good),
+                np.where(np.arange(7) == 6, np.inf, good), good.reshape(1, 7)):
+        with pytest.raises(ValueError):
+            env.step(bad)
+    after = (env.joint_state(), env.steps, pb.getBasePositionAndOrientation(env.task.peg, physicsClientId=env.cid))
+    assert np.array_equal(before[0], after[0]) and before[1] == after[1] and before[2] == after[2]
+    far = good.copy()
+    far[0], far[6] = 10.0, 1.5
+    _, _, _, _, info = env.step(far)
+    assert info["clipped"] == 2 and info["clipped_total"] == 2
+    env.close()
+
+
+def test_run_experts_table_shape():
+    table = sim.run_experts(tasks=("cap",), modes=("oracle", "nominal"), conditions=("normal",), trials=1,
+                            progress=False)
+    cell = table["cap"]["oracle"]["normal"]
+    assert cell["trials"] == 1 and cell["successes"] == 1 and cell["success_rate"] == 1.0
+    with pytest.raises(ValueError, match="valid tasks"):
+        sim.run_experts(tasks=("nope",), trials=1, progress=False)
