@@ -242,7 +242,48 @@ def cmd_speed(args: argparse.Namespace) -> int:
 # simulator: experts
 # ---------------------------------------------------------------------------------------------
 def add_sim_commands(sub: argparse._SubParsersAction) -> None:
-    pass
+    p = sub.add_parser("experts", help="success table of the scripted controllers (oracle / nominal / tactile)")
+    p.add_argument("--trials", type=int, default=20, help="episodes per task, controller and condition (default: %(default)s)")
+    p.add_argument("--tasks", default="peg,chip,cap,wipe", help="comma-separated tasks (default: %(default)s)")
+    p.add_argument("--modes", default="oracle,nominal,tactile", help="comma-separated controllers (default: %(default)s)")
+    p.add_argument("--conditions", default="normal", help="comma-separated conditions of normal, low_light, clutter (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="episode i uses seed SEED + i (default: %(default)s)")
+    p.add_argument("--out", default=None, help="also write the table as JSON to this file")
+    p.set_defaults(func=cmd_experts)
+
+
+def cmd_experts(args: argparse.Namespace) -> int:
+    import json
+
+    import sim
+    from common import atomic_write_text
+
+    def names(spec: str, valid: tuple, what: str) -> list[str]:
+        got = [s.strip() for s in spec.split(",") if s.strip()]
+        bad = [g for g in got if g not in valid]
+        if bad or not got:
+            raise UserError(f"unknown {what} '{bad[0] if bad else spec}'; choose from {', '.join(valid)}.")
+        return got
+
+    tasks = names(args.tasks, sim.TASKS, "task")
+    modes = names(args.modes, sim.MODES, "controller")
+    conditions = names(args.conditions, sim.CONDITIONS, "condition")
+    if args.trials < 1:
+        raise UserError(f"--trials must be at least 1, got {args.trials}.")
+    table = sim.run_experts(tasks, modes, conditions, args.trials, seed=args.seed, progress=True)
+    width = max(max(len(c) for c in conditions), len(f"{args.trials}/{args.trials} (100%)")) + 2
+    print(f"{'task':<6} {'controller':<10}" + "".join(f"{c:>{width}}" for c in conditions))
+    for task in tasks:
+        for mode in modes:
+            cells = [table[task][mode][c] for c in conditions]
+            text = [f"{x['successes']}/{x['trials']} ({100 * x['success_rate']:.0f}%)" for x in cells]
+            print(f"{task:<6} {mode:<10}" + "".join(f"{t:>{width}}" for t in text))
+    if args.out:
+        doc = {"trials": args.trials, "seed": args.seed, "targets": {"oracle": ">= 0.9", "tactile": ">= 0.8",
+                                                                     "nominal": "<= 0.5"}, "table": table}
+        atomic_write_text(args.out, json.dumps(doc, indent=2) + "\n")
+        print(f"wrote {args.out}")
+    return 0
 
 
 # ---------------------------------------------------------------------------------------------
