@@ -374,6 +374,7 @@ class Arm:
         self.control = control
         self.receive = receive
         self.address = f"{cfg.ip}:{RTDE_PORT}"
+        self.script_stopped = False  # after stopScript nothing can move the arm until a new connection
 
     @classmethod
     def connect(cls, cfg: ArmConfig, control_hz: float, read_only: bool = False) -> "Arm":
@@ -384,10 +385,15 @@ class Arm:
                                      f"arm: RTDE receive connection to {cfg.ip}")
         control = None
         if not read_only:
-            rtde_control = require("rtde_control", "ur_rtde", "driving the UR7e arm")
-            control = _call_with_timeout(lambda: rtde_control.RTDEControlInterface(cfg.ip), cfg.connect_timeout_s,
-                                         f"arm: RTDE control connection to {cfg.ip}")
-            control.setWatchdog(cfg.watchdog_hz)
+            try:
+                rtde_control = require("rtde_control", "ur_rtde", "driving the UR7e arm")
+                # Uploads and starts ur_rtde's control script; from here on the watchdog guards the arm.
+                control = _call_with_timeout(lambda: rtde_control.RTDEControlInterface(cfg.ip), cfg.connect_timeout_s,
+                                             f"arm: RTDE control connection to {cfg.ip}")
+                control.setWatchdog(cfg.watchdog_hz)
+            except BaseException:
+                receive.disconnect()
+                raise
         return cls(cfg, control_hz, control=control, receive=receive)
 
     def q(self) -> np.ndarray:
@@ -427,6 +433,8 @@ class Arm:
         """Stream one joint target with servoJ (speed/acceleration are unused by ur_rtde's servoJ)."""
         if self.control is None:
             raise RuntimeError("Arm.servo called on a read-only arm")
+        if self.script_stopped:
+            raise HardwareError("arm: the control script was stopped after an error; fix the cause and rerun.")
         self.control.kickWatchdog()
         ok = self.control.servoJ([float(v) for v in q], 0.5, 0.5, self.dt, self.cfg.servo_lookahead_s,
                                  self.cfg.servo_gain)
@@ -456,8 +464,9 @@ class Arm:
 
     def stop(self) -> list[str]:
         """servoStop then stopScript, each attempted even if the other fails; returns what failed."""
-        failed = []
-        if self.control is not None:
+        failed: list[str] = []
+        if self.control is not None and not self.script_stopped:
+            self.script_stopped = True
             for name in ("servoStop", "stopScript"):
                 try:
                     getattr(self.control, name)()
@@ -942,6 +951,8 @@ class RealEnv:
         self._confirm(f"to home {list(self.cfg.arm.home_q)}")
         # Bounded: the rate limit needs ceil(distance / step) periods; allow 2 s more to settle.
         n_max = int(np.abs(home - q).max() / self.cfg.safety.max_joint_step_rad) + int(2 * self.cfg.control_hz) + 1
+        if self.dry_run:
+            self.log(f"dry run: would servo home from q={np.round(q, 4).tolist()} to {list(self.cfg.arm.home_q)}")
         for _ in range(n_max):
             if np.abs(home - q).max() < self.cfg.arm.home_tolerance_rad or self.dry_run:
                 break
@@ -951,7 +962,7 @@ class RealEnv:
         else:
             raise HardwareError(f"arm: did not reach home within {n_max / self.cfg.control_hz:.1f} s (off by "
                                 f"{np.abs(home - q).max():.3f} rad); check arm.home_q, the safety limits and the pendant.")
-        self._command(home if not self.dry_run else q, 0.0)
+        self._command(q if self.dry_run else self.safety.filter(q, home)[0], 0.0)
 
     def emergency_stop(self, why: str) -> None:
         """servoStop + stopScript, gripper left as it is, and a message saying so."""
@@ -1036,7 +1047,7 @@ class RealEnv:
     def close(self) -> None:
         """Stop the arm and release the parts connected here (the gripper keeps its position)."""
         arm = getattr(self, "arm", None)
-        if arm is not None and not self._stopped:
+        if arm is not None:
             arm.stop()
         for part in reversed(self._owned):
             try:
