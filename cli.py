@@ -50,6 +50,10 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--image-size", type=int, default=64, help="camera image height = width in sim")
     p.add_argument("--env", choices=("sim", "real"), default="sim", help="simulator oracle, or a person on the real cell")
     p.add_argument("--robot", default="configs/robot.yaml", help="robot config for --env real")
+    p.add_argument("--mode", choices=("freedrive", "external"), default="freedrive",
+                   help="--env real: the person moves the arm in freedrive, or an external rig (e.g. GELLO) drives it")
+    p.add_argument("--dry-run", action="store_true", help="--env real: read every sensor, command no motion")
+    p.add_argument("--yes", action="store_true", help="--env real: skip the confirmation before the first motion")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_collect)
 
@@ -82,6 +86,8 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=None, help="results folder (default: beside the checkpoint, eval_<condition>)")
     p.add_argument("--env", choices=("sim", "real"), default="sim")
     p.add_argument("--robot", default="configs/robot.yaml", help="robot config for --env real")
+    p.add_argument("--dry-run", action="store_true", help="--env real: read every sensor, command no motion")
+    p.add_argument("--yes", action="store_true", help="--env real: skip the confirmation before the first motion")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_eval)
@@ -130,7 +136,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
                             f"install them with `pip install -r requirements-robot.txt`.") from None
         cfg = robot.load_robot_config(args.robot)
         for task in tasks:
-            robot.record_demos(cfg, task, args.episodes, args.out)
+            robot.record_demos(cfg, task, args.episodes, args.out, mode=args.mode, dry_run=args.dry_run, yes=args.yes)
         meta = data.index_folder(args.out, env="real", fps=cfg.control_hz)
         print(f"{len(meta['episodes'])} successful demonstrations indexed in {args.out}/{data.META_NAME}")
         return 0
@@ -184,8 +190,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.env == "real":
         import robot
 
-        rcfg = robot.load_robot_config(args.robot)
-        make_env = lambda task: robot.RealEnv(rcfg, task=task)  # noqa: E731
+        import dataclasses
+
+        import foretac
+
+        size = foretac.from_dict(foretac.Config, foretac.read_checkpoint(args.ckpt)["config"]).model.image_size
+        rcfg = dataclasses.replace(robot.load_robot_config(args.robot), image_size=(size, size))  # the model's size
+
+        def make_env(task: str):
+            return robot.RealEnv(rcfg, task=task, dry_run=args.dry_run, yes=args.yes)
     else:
         import sim
 
