@@ -18,12 +18,15 @@ Design choices
   with ~10 N, as on the real gripper, while the motor stays an implicit (stable) constraint.
 - **Tactile pads** (TSF-85-like, 22 x 37.5 mm, 7 rows along the finger x 4 columns across it, row 0 at the
   palm end, row 6 at the fingertip, column 0 at the finger's -x side). Reading = normal force per taxel /
-  full-scale force, clipped to [0, 1]. The pad's total normal force is PyBullet's contact force on the finger;
-  it is spread over the real contact area with a 2x2 grid of rays per taxel cast from inside the finger
-  through the pad surface: a ray whose hit lies within `tactile_proximity` of the surface (or behind it)
-  gets a weight growing linearly with penetration, and each taxel gets the force share of its rays' weights.
-  This is zero without contact, covers the whole touching face of a box (not its 4 contact points) and
-  varies smoothly as an object slides. Optional Gaussian noise (`tactile_noise`).
+  full-scale force (2 N), clipped to [0, 1]. The pad's total normal force is PyBullet's contact force on the
+  finger; it is spread over the real contact area with a 2x2 grid of rays per taxel cast from 3 mm inside
+  the finger through the pad surface, against the primitive shapes of the bodies touching that finger
+  (analytic ray-box / ray-cylinder tests in numpy, ~20x cheaper than PyBullet's rayTestBatch): a ray whose
+  hit lies within `tactile_proximity` (1 mm) of the surface, or behind it, gets a weight growing linearly
+  with penetration, and each taxel gets the force share of its rays' weights. This is zero without
+  contact, covers the whole touching face of a box (not its 4 contact points) and changes in small steps
+  (a quarter taxel) as an object slides. Optional Gaussian noise (`tactile_noise`, default off).
+  Pads are normal-pressure only, like the TSF-85: shear (an object's weight, a twist) is not measured.
 - **Cameras.** External (fixed, global view) and wrist (on the gripper, looking along the fingers); RGB,
   default 64 x 64, tiny renderer without shadows or segmentation (the cheap path).
 - **Timing.** Physics 240 Hz, 4 substeps per control step: control, tactile and images at 60 Hz (paper).
@@ -40,16 +43,31 @@ Design choices
     is drawn (the error of a camera estimate). The chamfer pushes the peg sideways, which the pads feel as a
     left/right imbalance. Success: peg inserted 15 mm.
   * `chip`: pick a fragile chip and place it in a tray. Hidden: its mass (25-250 g, log-uniform) and its
-    breaking force (2-3x the grip force needed to hold it). Too weak a grip slips out; too strong breaks it.
-    The pads feel the chip leave the fingers when it slips. Success: in the tray, unbroken, released.
-  * `cap`: unscrew a cap from a fixed bottle and lift it. Hidden: the number of turns before the thread
-    releases (0.5-1.25). While engaged, pulling up makes the pads slide up the cap (the contact moves toward
-    the fingertip rows); once released the cap comes with the fingers. Success: cap lifted 30 mm.
-  * `wipe`: press an eraser (held at the start) against a vertical board and wipe a marked strip. Hidden:
-    the stiffness of the board's compliant mount (250-4000 N/m, log-uniform), so a fixed press depth gives a
-    force anywhere from 1 to 17 N. The press force pushes the eraser along the closing axis: the pads feel
-    it as an imbalance. A mark is wiped (turns white) while the press force is inside [2.5, 6] N; above
-    6 N the board is damaged (failure). Success: 80 % of the marks wiped.
+    breaking force (2-3x the grip force per pad needed to hold it, which is 1.5x the Coulomb bound
+    m g / (2 mu) because Bullet's friction creeps). Too weak a grip slips out; too strong breaks it (the
+    chip turns red). The pads feel the contact shrink toward the fingertip rows when it slips. Success: in the
+    tray, unbroken, released.
+  * `cap`: unscrew a cap from a fixed bottle and lift it. The cap is a link of the bottle on a prismatic
+    (thread lift, 2 mm per turn, stiff while engaged) and a revolute joint (0.05 N m thread friction).
+    Hidden: the number of turns before the thread releases (0.5-1.25, nominal 3/4). While engaged, pulling
+    up makes the pads slide up the cap (the contact moves toward the fingertip rows); once released the cap
+    slides off freely and comes with the fingers. Success: cap lifted 30 mm off its seat.
+  * `wipe`: press an eraser (held at the start) against a vertical board and wipe a marked strip of 10
+    marks. Hidden: the stiffness of the board's compliant mount (250-4000 N/m, log-uniform; an explicit
+    spring-damper, damping ratio 0.7, on a 0.5 kg plate), so a fixed press depth gives a force anywhere
+    from 1 to 17 N. The board is vertical so that the press force pushes the eraser along the closing axis:
+    the pads feel it as a left/right imbalance (a normal-pressure pad cannot feel a push along the finger).
+    A mark is wiped (turns white) while the press force is inside [2.5, 6] N; above 6 N the board is
+    damaged (failure). Success: 80 % of the marks wiped.
+- **Scripted controllers** (`Expert`): Cartesian smoothstep moves of the grasp point, turned into joint
+  targets by damped-least-squares IK on the DH chain. `oracle` reads the hidden variable and adds
+  0.5-0.8 s free-space detours of 1-2.5 cm that it returns from; `nominal` assumes the nominal value (hole
+  where drawn, 79 g chip, 3/4 turn, 1000 N/m board); `tactile` gets it from the pads: slides the peg toward
+  the weaker pad while the chamfer pushes, raises the grip 1.5x each time a 12 mm lift test shows slip,
+  turns the cap a quarter at a time and tests whether a pull slides the pads, and measures the board's
+  force-vs-depth slope on contact, then holds the press force with integral control on the imbalance.
+- **Friction.** Grasped parts and pads use PyBullet's friction anchors, which stop most of the creep that
+  otherwise lets held objects slide out slowly; Bullet combines friction coefficients by multiplying.
 - **Conditions** (paper Sec. IV-D): `low_light` scales the images by 0.3 and adds Gaussian noise (sigma 6
   grey levels, the gain noise of a dark scene); `clutter` adds 3-6 static task-irrelevant objects outside
   the task's working area. Neither changes the hidden variables or the success check.
@@ -92,7 +110,7 @@ class SimConfig:
     # timing (paper Sec. IV-A: everything recorded at 60 Hz)
     physics_hz: int = 240  # PyBullet's default step; stable for the contact stiffness used here
     control_hz: int = 60  # control, tactile and image rate of the paper
-    solver_iterations: int = 50  # PyBullet default; fewer makes the stacked grasp contacts jitter
+    solver_iterations: int = 50  # PyBullet default; at 30 the peg jams on the chamfer and grasps creep more
     # arm
     joint_speed_limit: float = math.pi  # rad/s, UR7e datasheet: 180 deg/s on every joint
     joint_torques: tuple[float, ...] = (150.0, 150.0, 150.0, 28.0, 28.0, 28.0)  # N m, UR5e/UR7e joint sizes
@@ -117,8 +135,8 @@ class SimConfig:
     peg_chamfer: float = 0.005  # m, 45 deg chamfer width; catches the peg for every hidden offset
     peg_depth: float = 0.015  # m of insertion counted as success
     # chip
-    chip_mass_range: tuple[float, float] = (0.025, 0.25)  # kg, log-uniform: 10x range of needed grip
-    chip_mass_nominal: float = 0.079  # kg assumed without touch: geometric mean of the range
+    chip_mass_range: tuple[float, float] = (0.02, 0.32)  # kg, log-uniform: 16x range of needed grip
+    chip_mass_nominal: float = 0.08  # kg assumed without touch: geometric mean of the range
     chip_break_ratio: tuple[float, float] = (2.0, 3.0)  # breaking force / force needed to hold
     chip_friction: float = 0.5  # chip-pad friction; Coulomb grip per pad = m g / (2 mu)
     chip_creep_factor: float = 1.5  # holding force / Coulomb bound, measured for Bullet's creeping friction
@@ -133,7 +151,8 @@ class SimConfig:
     wipe_force_band: tuple[float, float] = (2.5, 6.0)  # N, press force that wipes without damage
     wipe_fraction: float = 0.8  # of the 10 marks, for success
     # step limits (60 Hz): a few seconds each, paper-like short episodes
-    max_steps: dict = dataclasses.field(default_factory=lambda: {"peg": 360, "chip": 600, "cap": 600, "wipe": 540})
+    max_steps: dict[str, int] = dataclasses.field(
+        default_factory=lambda: {"peg": 360, "chip": 600, "cap": 600, "wipe": 540})
 
     def __post_init__(self) -> None:
         if self.physics_hz % self.control_hz:
@@ -148,6 +167,16 @@ class SimConfig:
         unknown = sorted(set(self.max_steps) - set(TASKS))
         if unknown:
             raise ValueError(f"max_steps has unknown tasks {unknown}; valid tasks are {', '.join(TASKS)}")
+
+
+def load_config(path: str | os.PathLike | None = None) -> SimConfig:
+    """SimConfig from a flat YAML mapping (e.g. configs/sim.yaml); None gives the defaults.
+
+    Unknown keys and wrong types are `common.UserError`s naming the key.
+    """
+    from common import from_dict, load_yaml
+
+    return SimConfig() if path is None else from_dict(SimConfig, load_yaml(path))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -328,28 +357,29 @@ class TactilePads:
         return np.array(p), np.array(pb.getMatrixFromQuaternion(q)).reshape(3, 3)
 
     def _ray_entry(self, O: np.ndarray, D: np.ndarray, touching: set) -> np.ndarray:
-        """Distance along each ray [N] to the first surface of the touching bodies (inf where none)."""
+        """Distance along each ray (origins O [N, 3], unit directions D [N, 3]) to the first surface of the
+        touching bodies' boxes and cylinders; inf where a ray meets none."""
         best = np.full(len(O), np.inf)
         for body, link in touching:
             P, Rb = self._com_pose(body, link)
             for gtype, dims, lp, lR in self._shape_list(body, link):
                 Rs, ps = Rb @ lR, P + Rb @ lp
-                o, d = (O - ps) @ Rs, D @ Rs  # [N, 3], [3] in the shape frame
+                o, d = (O - ps) @ Rs, D @ Rs  # [N, 3] each, in the shape frame
                 d = np.where(np.abs(d) < 1e-12, 1e-12, d)
-                if gtype == pb.GEOM_BOX:
+                if gtype == pb.GEOM_BOX:  # slab test
                     h = dims / 2
                     t1, t2 = (-h - o) / d, (h - o) / d  # [N, 3]
                     t_in, t_out = np.minimum(t1, t2).max(1), np.maximum(t1, t2).min(1)
-                elif gtype == pb.GEOM_CYLINDER:
+                elif gtype == pb.GEOM_CYLINDER:  # side (quadratic in the xy plane) and the two caps
                     hl, r = dims[0] / 2, dims[1]
-                    a = d[0] ** 2 + d[1] ** 2
-                    b = 2 * (o[:, 0] * d[0] + o[:, 1] * d[1])
+                    a = d[:, 0] ** 2 + d[:, 1] ** 2
+                    b = 2 * (o[:, 0] * d[:, 0] + o[:, 1] * d[:, 1])
                     c = o[:, 0] ** 2 + o[:, 1] ** 2 - r * r
                     disc = b * b - 4 * a * c
                     sq = np.sqrt(np.maximum(disc, 0.0))
-                    s_in, s_out = (-b - sq) / (2 * a), (-b + sq) / (2 * a)
-                    s_in, s_out = np.where(disc >= 0, s_in, np.inf), np.where(disc >= 0, s_out, -np.inf)
-                    z1, z2 = (-hl - o[:, 2]) / d[2], (hl - o[:, 2]) / d[2]
+                    s_in = np.where(disc >= 0, (-b - sq) / (2 * a), np.inf)
+                    s_out = np.where(disc >= 0, (-b + sq) / (2 * a), -np.inf)
+                    z1, z2 = (-hl - o[:, 2]) / d[:, 2], (hl - o[:, 2]) / d[:, 2]
                     t_in, t_out = np.maximum(s_in, np.minimum(z1, z2)), np.minimum(s_out, np.maximum(z1, z2))
                 else:  # only primitive boxes and cylinders are built in this cell
                     continue
@@ -362,20 +392,24 @@ class TactilePads:
         out = np.zeros((2, self.ROWS, self.COLS), dtype=np.float32)
         R, C, S = self.ROWS, self.COLS, self.SUB
         prox = self.cfg.tactile_proximity
-        for k, f in enumerate(self.fingers):
-            cps = pb.getContactPoints(bodyA=self.robot, linkIndexA=f, physicsClientId=self.client)
-            force = sum(c[9] for c in cps)
-            if force <= 0:
-                continue
-            P, Rf = self._com_pose(self.robot, f)
-            start, direction = self.local[k]
-            t = self._ray_entry(start @ Rf.T + P, Rf @ direction, {(c[2], c[4]) for c in cps})
+        cps = [pb.getContactPoints(bodyA=self.robot, linkIndexA=f, physicsClientId=self.client) for f in self.fingers]
+        forces = [sum(c[9] for c in cp) for cp in cps]
+        active = [k for k in range(2) if forces[k] > 0]
+        if active:  # one batch of rays for both pads, against every body touching either
+            origins, dirs = [], []
+            for k in active:
+                P, Rf = self._com_pose(self.robot, self.fingers[k])
+                start, direction = self.local[k]
+                origins.append(start @ Rf.T + P)
+                dirs.append(np.broadcast_to(Rf @ direction, start.shape))
+            touching = {(c[2], c[4]) for k in active for c in cps[k]}
+            t = self._ray_entry(np.concatenate(origins), np.concatenate(dirs), touching).reshape(len(active), -1)
             s = t - self.back  # signed distance of the surface from the pad (negative: pressed into it)
             w = np.where(t <= self.back + self.reach, np.clip((prox - s) / prox, 0.0, 3.0), 0.0)
-            w = w.reshape(R, S, C, S).sum((1, 3))  # [R, C]
-            if w.sum() <= 0:  # contact at the very rim, missed by every ray: put it on the nearest rim taxel
-                w = self._rim_fallback(k, cps)
-            out[k] = force * w / w.sum() / self.cfg.taxel_full_scale
+            w = w.reshape(len(active), R, S, C, S).sum((2, 4))  # [active, R, C]
+            for i, k in enumerate(active):
+                wk = w[i] if w[i].sum() > 0 else self._rim_fallback(k, cps[k])  # rim contact missed by all rays
+                out[k] = forces[k] * wk / wk.sum() / self.cfg.taxel_full_scale
         if rng is not None and self.cfg.tactile_noise > 0:
             out += rng.normal(0.0, self.cfg.tactile_noise, out.shape).astype(np.float32)
         return np.clip(out, 0.0, 1.0)
@@ -503,24 +537,17 @@ class PegTask(Task):
         h, c, out, zt = self.PEG_HALF[0] + cfg.peg_clearance, cfg.peg_chamfer, 0.045, self.Z_TOP
         boxes = [((out, out, 0.0025), (0, 0, 0.0025), (0, 0, 0, 1))]  # floor, hole 25 mm deep
         L, T = c * math.sqrt(2), 0.004
-        for axis in (0, 1):
+        for axis in (0, 1):  # walls normal to x (axis 0) and to y (axis 1)
             for s in (1.0, -1.0):
-                def vec(n, t, z):  # normal-axis coordinate n, tangential t -> xyz
+                def vec(n, t, z):  # (normal, tangential, z) -> xyz for this wall
                     return (n, t, z) if axis == 0 else (t, n, z)
-                half = lambda hn, ht, hz: vec(hn, ht, hz)
-                wall_n = (h + c + out) / 2
-                boxes.append((half((out - h - c) / 2, out, zt / 2), vec(s * wall_n, 0, zt / 2), (0, 0, 0, 1)))
-                boxes.append((half(c / 2, out, (zt - c) / 2), vec(s * (h + c / 2), 0, (zt - c) / 2), (0, 0, 0, 1)))
+                boxes.append((vec((out - h - c) / 2, out, zt / 2), vec(s * (h + c + out) / 2, 0, zt / 2), (0, 0, 0, 1)))
+                boxes.append((vec(c / 2, out, (zt - c) / 2), vec(s * (h + c / 2), 0, (zt - c) / 2), (0, 0, 0, 1)))
                 # chamfer: a thin box whose top face is the 45 deg plane from (h, zt - c) to (h + c, zt)
-                nvec = np.array(vec(-s, 0, 1.0)) / math.sqrt(2)
-                mid = np.array(vec(s * (h + c / 2), 0, zt - c / 2)) - nvec * T / 2
-                if axis == 1:
-                    orn = pb.getQuaternionFromEuler((s * math.pi / 4, 0, 0))
-                    hx = (out, L / 2, T / 2)
-                else:
-                    orn = pb.getQuaternionFromEuler((0, -s * math.pi / 4, 0))
-                    hx = (L / 2, out, T / 2)
-                boxes.append((hx, tuple(mid), orn))
+                normal = np.array(vec(-s, 0, 1.0)) / math.sqrt(2)
+                mid = np.array(vec(s * (h + c / 2), 0, zt - c / 2)) - normal * T / 2
+                euler = (s * math.pi / 4, 0, 0) if axis == 1 else (0, -s * math.pi / 4, 0)
+                boxes.append((vec(L / 2, out, T / 2), tuple(mid), pb.getQuaternionFromEuler(euler)))
         col, vis = _shape_array(cid, boxes, (0.6, 0.62, 0.66, 1), offset=(0, -delta, 0))
         self.block = pb.createMultiBody(0, col, vis, basePosition=(xh, yh + delta, 0), physicsClientId=cid)
         pb.changeDynamics(self.block, -1, lateralFriction=0.3, physicsClientId=cid)
@@ -820,7 +847,7 @@ class Env:
             placed += 1
 
     def reset(self, seed: int | None = None) -> tuple[dict, dict]:
-        """Rebuild the scene for episode `seed` (everything random comes from one local Generator)."""
+        """Rebuild the scene for episode `seed` (everything random comes from one local Generator; None = 0)."""
         cid, cfg = self.cid, self.cfg
         self.seed = int(seed) if seed is not None else 0
         self.rng = np.random.default_rng(self.seed)
@@ -931,8 +958,8 @@ class Env:
         st = pb.getLinkState(self.robot, self.tool0, physicsClientId=self.cid)
         R = np.array(pb.getMatrixFromQuaternion(st[5])).reshape(3, 3)
         p = np.array(st[4])
-        eye = p + R @ np.array([0.07, 0.0, 0.03])
-        target = p + R @ np.array([0.0, 0.0, TCP_OFFSET + 0.06])
+        eye = p + R @ np.array([0.06, 0.0, PALM_LENGTH - 0.015])  # beside the palm, near its lower edge
+        target = p + R @ np.array([0.0, 0.0, TCP_OFFSET + 0.05])  # 5 cm beyond the grasp point
         return pb.computeViewMatrix(eye.tolist(), target.tolist(), (-R[:, 0]).tolist(), physicsClientId=self.cid)
 
     def _observe(self) -> dict:
@@ -940,7 +967,10 @@ class Env:
                "tactile": self.pads.read(self.rng),
                "instruction": self.instruction}
         if self.render:
-            imgs = np.stack([self._camera(self.ext_view), self._camera(self.wrist_view())])  # [2, 3, H, W]
+            self.views = (self.ext_view, self.wrist_view())  # kept for the benchmark's raw bound
+            imgs = np.empty((2, 3, self.image_size, self.image_size), dtype=np.uint8)  # [2, 3, H, W]
+            for i, v in enumerate(self.views):
+                imgs[i] = self._camera(v)
             if self.condition == "low_light":
                 noise = self.rng.normal(0.0, self.cfg.low_light_noise, imgs.shape)
                 imgs = np.clip(imgs * self.cfg.low_light_gain + noise, 0, 255).astype(np.uint8)
@@ -1069,6 +1099,11 @@ class Expert:
         w = tac.sum(1)
         return float((w * np.arange(len(w))).sum() / w.sum()) if w.sum() > 1e-6 else float("nan")
 
+    def _contact_rows(self) -> float:
+        """Length of pad in contact, in rows: each row counts its pressure relative to the most pressed row."""
+        rows = self.obs["tactile"].sum((0, 2))  # [7]
+        return float((rows / rows.max()).sum()) if rows.max() > 1e-6 else 0.0
+
     def _grip_for(self, half_width: float, force: float) -> float:
         """Gripper command that squeezes an object of this half width with `force` N per pad."""
         cfg = self.env.cfg
@@ -1116,19 +1151,21 @@ class Expert:
         yield from self._move((cx, cy, z_grasp), 0.1, grip=self._grip_for(half[1], force))
         yield from self._hold(6)
         if self.mode == "tactile":
-            # slip test: lift 6 mm; if the chip stayed on the table the contact moved toward the fingertip rows.
-            # Then squeeze 1.5x harder and retry; the first force that holds is < 1.5x the holding force.
+            # slip test: lift 12 mm; if the chip stays behind, the length of pad it covers shrinks (or it leaves
+            # the pad). Then squeeze 1.5x harder and retry; the first force that holds is < 1.5x the holding force.
             for _ in range(8):
                 yield from self._wait_grasp()
-                c0 = self._row_centroid()
-                yield from self._move((cx, cy, z_grasp + 0.006), 0.04)
-                yield from self._hold(3)
-                c1 = self._row_centroid()
-                if not (math.isnan(c1) or c1 - c0 > 0.3):
+                length0 = self._contact_rows()
+                yield from self._move((cx, cy, z_grasp + 0.012), 0.06)
+                shrink = 0.0
+                for _ in range(6):  # watch a moment for slow creep
+                    yield self._action()
+                    shrink = max(shrink, length0 - self._contact_rows())
+                if shrink < 0.4:
                     break
                 force *= 1.5
-                yield from self._move((cx, cy, z_grasp + 0.006), 0.1, grip=self._grip_for(half[1], force))
-                yield from self._move((cx, cy, z_grasp), 0.04)
+                yield from self._move((cx, cy, z_grasp + 0.012), 0.1, grip=self._grip_for(half[1], force))
+                yield from self._move((cx, cy, z_grasp), 0.06)
                 yield from self._hold(3)
             force *= 1.25  # margin for the transport; 1.5 x 1.25 stays below the 2x breaking margin
             yield from self._move(self.tcp, 0.1, grip=self._grip_for(half[1], force))
@@ -1266,12 +1303,14 @@ def run_experts(tasks=TASKS, modes=MODES, conditions=("normal",), trials: int = 
     return table
 
 
-def benchmark(steps: int = 600, task: str = "peg", image_size: int = 64, seed: int = 0) -> dict:
+def benchmark(steps: int = 600, task: str = "peg", image_size: int = 64, seed: int = 0, repeats: int = 3) -> dict:
     """env.step rate with both cameras, the raw PyBullet bound on the same scene, and the rate without images.
 
     The actions are the oracle's, recorded first (untimed) so the timed loops do only stepping. The raw
     bound runs the same number of stepSimulation calls (substeps per step) and getCameraImage calls (two
-    per step, same size, renderer and flags) on the same scene, with nothing else.
+    per step, same size, renderer, flags and camera poses as the rendered run) on the same scene, with
+    nothing else but one setJointMotorControlArray call per step that moves the arm along the same targets
+    (without it the wrist camera would look at an empty scene and draw fewer pixels). Rates in steps/s.
     """
     env = Env(task, image_size=image_size, render=False)
     expert = Expert(env, "oracle")
@@ -1283,12 +1322,16 @@ def benchmark(steps: int = 600, task: str = "peg", image_size: int = 64, seed: i
         obs, *_ = env.step(a)
     env.close()
 
+    views = []  # camera poses of the rendered run, so the raw bound draws the same pictures
+
     def timed(render: bool) -> float:
         e = Env(task, image_size=image_size, render=render)
         e.reset(seed=seed)
         t0 = time.perf_counter()
         for a in actions:
             e.step(a)
+            if render:
+                views.append(e.views)
         dt = time.perf_counter() - t0
         e.close()
         return steps / dt
@@ -1296,19 +1339,29 @@ def benchmark(steps: int = 600, task: str = "peg", image_size: int = 64, seed: i
     def raw() -> float:
         e = Env(task, image_size=image_size, render=True)
         e.reset(seed=seed)
-        cid, n, views = e.cid, image_size, (e.ext_view, e.wrist_view())
+        cid, n, joints = e.cid, image_size, e.arm_joints + [e.finger_links[0]]
+        forces = list(e.cfg.joint_torques) + [2 * e.cfg.grip_force_cap]
+        targets = [list(a[:6]) + [a[6] * e.cfg.stroke / 2] for a in actions]
         t0 = time.perf_counter()
-        for _ in range(steps):
+        for i in range(steps):
+            # one motor call, so the arm moves as in the rendered run and the cameras see the same scene
+            pb.setJointMotorControlArray(e.robot, joints, pb.POSITION_CONTROL, targetPositions=targets[i],
+                                         forces=forces, physicsClientId=cid)
             for _ in range(e.substeps):
                 pb.stepSimulation(physicsClientId=cid)
-            for v in views:
+            for v in views[i]:
                 pb.getCameraImage(n, n, v, e.proj, shadow=0, renderer=pb.ER_TINY_RENDERER,
                                   flags=pb.ER_NO_SEGMENTATION_MASK, physicsClientId=cid)
         dt = time.perf_counter() - t0
         e.close()
         return steps / dt
 
-    rendered, bound, no_render = timed(True), raw(), timed(False)
+    rendered, bound, no_render = 0.0, 0.0, 0.0
+    for _ in range(repeats):  # interleaved, best of `repeats`: other processes only ever slow a run down
+        views.clear()
+        rendered = max(rendered, timed(True))
+        bound = max(bound, raw())
+        no_render = max(no_render, timed(False))
     return {"task": task, "steps": steps, "image_size": image_size,
             "steps_per_s_render": round(rendered, 1), "raw_bound_steps_per_s": round(bound, 1),
             "render_over_raw": round(rendered / bound, 3), "steps_per_s_no_render": round(no_render, 1),

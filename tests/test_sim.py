@@ -280,6 +280,21 @@ def test_bad_actions_raise_and_leave_state_untouched():
     env.close()
 
 
+def test_config_yaml_holds_the_defaults_and_rejects_unknown_keys(tmp_path):
+    from pathlib import Path
+
+    from common import UserError
+
+    assert sim.load_config(Path(__file__).parent.parent / "configs" / "sim.yaml") == sim.SimConfig()
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("grip_stifness: 3.0\n")
+    with pytest.raises(UserError, match="grip_stifness"):
+        sim.load_config(bad)
+    bad.write_text("max_steps: {peg: 100, stack: 5}\n")
+    with pytest.raises(UserError, match="valid tasks"):
+        sim.load_config(bad)
+
+
 def test_run_experts_table_shape():
     table = sim.run_experts(tasks=("cap",), modes=("oracle", "nominal"), conditions=("normal",), trials=1,
                             progress=False)
