@@ -1161,7 +1161,7 @@ class Expert:
                 for _ in range(6):  # watch a moment for slow creep
                     yield self._action()
                     shrink = max(shrink, length0 - self._contact_rows())
-                if shrink < 0.4:
+                if shrink < 0.7:  # creep of a few mm happens even at twice the Coulomb force
                     break
                 force *= 1.5
                 yield from self._move((cx, cy, z_grasp + 0.012), 0.1, grip=self._grip_for(half[1], force))
