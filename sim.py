@@ -781,6 +781,10 @@ class Env:
     obs = {"images": uint8 [2, 3, H, W] (external, wrist; absent with render=False),
            "state": float32 [7] (6 joint positions rad, gripper closure 0 open..1 closed),
            "tactile": float32 [2, 7, 4] (left = +y finger of the tool, right), "instruction": str}
+    info = {"success": bool, "failed": bool (irrecoverable: broken chip, damaged board),
+            "clipped": action entries clipped this step, "clipped_total": since reset, "steps": int}
+    `env.task.hidden` holds the episode's hidden variable (privileged: only the oracle reads it) and
+    `env.task.visible` what a vision system could estimate (object poses and sizes).
     """
 
     fps = 60
@@ -855,7 +859,7 @@ class Env:
         pb.setPhysicsEngineParameter(fixedTimeStep=1.0 / cfg.physics_hz, numSolverIterations=cfg.solver_iterations,
                                      deterministicOverlappingPairs=1, physicsClientId=cid)
         pb.setGravity(0, 0, -9.81, physicsClientId=cid)
-        table = _body(cid, "box", (0.9, 0.9, 0.02), (0.3, 0, -0.02), (0.72, 0.6, 0.45, 1), friction=0.6)
+        _body(cid, "box", (0.9, 0.9, 0.02), (0.3, 0, -0.02), (0.72, 0.6, 0.45, 1), friction=0.6)  # table top at z = 0
         self._build_robot()
         self.pads = TactilePads(cfg, self.robot, self.finger_links, cid)
         self.task = TASK_CLASSES[self.task_name](self, self.rng)

@@ -139,6 +139,24 @@ def test_grasp_near_the_tip_lights_tip_rows_only():
     env.close()
 
 
+def test_readings_change_in_small_steps_as_object_slides():
+    """Slide the held peg 1 mm at a time toward the fingertip: the pressure's row centroid moves steadily."""
+    env = sim.Env("peg", render=False)
+    centroids = []
+    for mm in range(0, 9):
+        env.reset(seed=0)
+        peg = env.task.peg
+        pos, orn = pb.getBasePositionAndOrientation(peg, physicsClientId=env.cid)
+        pb.resetBasePositionAndOrientation(peg, (pos[0], pos[1], pos[2] - mm * 1e-3), orn, physicsClientId=env.cid)
+        obs, *_ = env.step(hold_action(env))
+        rows = obs["tactile"].sum((0, 2))  # [7]
+        centroids.append(float((rows * np.arange(7)).sum() / rows.sum()))
+    env.close()
+    steps = np.diff(centroids)
+    assert np.all(steps >= -0.02), centroids  # monotone toward the tip (row 6)
+    assert steps.max() < 0.35 and centroids[-1] - centroids[0] > 0.5, centroids
+
+
 def test_push_along_closing_axis_unbalances_pads():
     env = sim.Env("peg", render=False)
     env.reset(seed=0)
@@ -164,7 +182,7 @@ def test_wiping_pushes_eraser_into_right_pad():
     obs, _ = env.reset(seed=0)
     expert = sim.Expert(env, "oracle")
     for _ in range(300):
-        obs, _, term, _, info = env.step(expert.act(obs))
+        obs, _, term, _, _ = env.step(expert.act(obs))
         if getattr(env.task, "press_force", 0.0) > 2.0 or term:
             break
     fs = env.cfg.taxel_full_scale
@@ -264,7 +282,7 @@ def test_unknown_names_raise_naming_valid_ones():
 
 def test_bad_actions_raise_and_leave_state_untouched():
     env = sim.Env("peg", render=False)
-    obs, _ = env.reset(seed=0)
+    env.reset(seed=0)
     before = (env.joint_state().copy(), env.steps, pb.getBasePositionAndOrientation(env.task.peg, physicsClientId=env.cid))
     good = hold_action(env)
     for bad in (good[:6], np.append(good, 0.0), np.where(np.arange(7) == 2, np.nan, good),
