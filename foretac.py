@@ -173,7 +173,7 @@ class EvalConfig:
 
     replan: int = 10  # query the policy every `replan` steps and execute its chunk in between
     trials: int = 20
-    seed: int = 1_000_000  # evaluation seeds start here; collection seeds stay far below it
+    seed: int = 1_000_000_000  # evaluation seeds start here; `collect` seeds (seed·10⁶ + …) stay below it for --seed < 1000
 
     def __post_init__(self) -> None:
         if self.replan < 1:
@@ -188,6 +188,11 @@ class Config:
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     device: Literal["auto", "cpu", "cuda"] = "auto"
+
+    def __post_init__(self) -> None:
+        if self.eval.replan > self.model.horizon:
+            raise ValueError(f"eval.replan {self.eval.replan} exceeds model.horizon {self.model.horizon}: "
+                             f"the policy would run out of its chunk between queries")
 
 
 def load_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -> Config:
@@ -718,8 +723,16 @@ class ForeTacVLA(nn.Module):
         The prefix and its keys/values are computed once and reused at every step. -> [B, H, A]
         (normalized actions). `generator` must live on the model's device.
         """
+        return self.sample_with_forecast(obs, generator)[0]
+
+    @torch.no_grad()
+    def sample_with_forecast(self, obs: dict, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """`sample_actions` and `forecast` from one prefix pass, as a controller wants them.
+
+        -> (actions [B, H, A], T̂ [B, O, F, 7, 4] or None for variants without a forecaster).
+        """
         c = self.cfg
-        prefix, prefix_mask, _ = self._prefix(obs)
+        prefix, prefix_mask, delta = self._prefix(obs)
         kv = self.expert.prefix_kv(prefix)
         B = prefix.shape[0]
         x = torch.randn((B, c.horizon, c.action_dim), device=prefix.device, generator=generator)  # x_1 = ε
@@ -730,7 +743,8 @@ class ForeTacVLA(nn.Module):
         for i in range(c.flow_steps):
             t = times[i].expand(B)  # [B]
             x = x - dt * self.expert(x, t, kv, prefix_mask, [m[i:i + 1] for m in mods])  # x_{t-dt} = x_t - dt·v
-        return x  # [B, H, A]
+        future = None if delta is None else obs["tactile"][:, -1:].float() + delta  # Eq. (7)
+        return x, future  # [B, H, A], [B, O, F, 7, 4]
 
     @torch.no_grad()
     def forecast(self, obs: dict) -> torch.Tensor:

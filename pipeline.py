@@ -16,6 +16,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
+import threading
 import time
 from collections import deque
 from dataclasses import replace
@@ -67,9 +69,24 @@ class _Dist:
         torch.distributed.all_reduce(t)
         return float(t) / self.world
 
-    def barrier(self) -> None:
+    def all_finite(self, x: torch.Tensor) -> bool:
+        """True when `x` is finite on every rank (so that all ranks stop together, none hangs)."""
+        ok = torch.isfinite(x.detach()).all().to(torch.float64).reshape(1).cpu()
         if self.enabled:
-            torch.distributed.barrier()
+            torch.distributed.all_reduce(ok, op=torch.distributed.ReduceOp.MIN)
+        return bool(ok.item())
+
+    def check_in_sync(self, model: torch.nn.Module) -> None:
+        """After training, every rank must hold the same weights; a difference is a bug, not a user error."""
+        if not self.enabled:
+            return
+        with torch.no_grad():
+            s = torch.stack([p.double().sum() for p in model.parameters()]).sum().reshape(1).cpu()
+        lo, hi = s.clone(), s.clone()
+        torch.distributed.all_reduce(lo, op=torch.distributed.ReduceOp.MIN)
+        torch.distributed.all_reduce(hi, op=torch.distributed.ReduceOp.MAX)
+        if not torch.equal(lo, hi):
+            raise RuntimeError(f"DDP ranks hold different weights after training ({lo.item()} vs {hi.item()})")
 
     def close(self) -> None:
         if self.enabled and torch.distributed.is_initialized():
@@ -77,8 +94,12 @@ class _Dist:
 
 
 @torch.no_grad()
-def validate(model: ForeTacVLA, ds: data.EpisodeDataset, cfg: Config, device: torch.device, progress: float) -> dict:
-    """Validation loss and forecast MAE on fixed batches (the same rows and noise every time)."""
+def validate(model: ForeTacVLA, ds: data.EpisodeDataset, cfg: Config, device: torch.device) -> dict:
+    """Validation loss and forecast MAE on fixed batches (the same rows and noise every time).
+
+    Always as at inference (progress 1.0: future tokens from the forecaster), so that losses before
+    and after the curriculum switch compare and `best.pt` is chosen by what a rollout will see.
+    """
     model.eval()
     rng = np.random.default_rng(12345)
     g = torch.Generator(device=device).manual_seed(12345)
@@ -86,7 +107,7 @@ def validate(model: ForeTacVLA, ds: data.EpisodeDataset, cfg: Config, device: to
     n = min(cfg.train.val_batches, max(1, len(ds) // cfg.train.batch_size))
     for _ in range(n):
         idx = rng.choice(len(ds), size=min(cfg.train.batch_size, len(ds)), replace=False)
-        _, m = model.loss(to_device(ds.get_batch(idx), device), progress, generator=g)
+        _, m = model.loss(to_device(ds.get_batch(idx), device), 1.0, generator=g)
         for k, v in m.items():
             sums[k] = sums.get(k, 0.0) + v / n
     model.train()
@@ -104,28 +125,33 @@ def _make_optimizer(model: ForeTacVLA, cfg: foretac.TrainConfig) -> torch.optim.
                               {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr, betas=(0.9, 0.95))
 
 
+def step_seed(seed: int, rank: int, step: int) -> int:
+    """Seed of the flow-time and noise draws of one optimizer step on one rank.
+
+    Reseeding every step from (seed, rank, step) makes a resumed run draw exactly what an
+    uninterrupted one would, on any device and for every DDP rank, without saving generator state.
+    """
+    return int(np.random.SeedSequence([seed, rank, step]).generate_state(1, dtype=np.uint64)[0] >> 1)
+
+
 def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool = False, stop_at: int | None = None,
           progress: bool = True) -> dict:
     """Train `cfg.model.variant` on the episodes in `data_dir`; checkpoints and logs go to `out_dir`.
 
     `stop_at` ends the run early at that step (with a checkpoint), as an interruption would; `resume`
     continues from `out_dir/last.pt` and gives the same weights as an uninterrupted run on CPU.
-    -> summary dict (final step, losses, wall time, paths).
+    Ctrl-C finishes the running step, saves `last.pt` and stops. -> summary dict.
     """
     from tqdm import tqdm
 
     device = foretac.resolve_device(cfg.device)
-    dist = _Dist(device)
-    if dist.enabled and device.type == "cuda":
-        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
-        torch.cuda.set_device(device)
+    tc, m = cfg.train, cfg.model
     out = Path(out_dir)
     last_path = out / "last.pt"
     log_path = out / "log.jsonl"
-    tc = cfg.train
 
     meta = data.read_metadata(data_dir)
-    data.check_metadata(meta, image_size=cfg.model.image_size)
+    data.check_metadata(meta, image_size=m.image_size)
     train_files, val_files = data.split_episodes(meta, tc.val_fraction, tc.seed)
 
     ck = None
@@ -142,33 +168,39 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
     else:
         if last_path.exists():
             raise UserError(f"'{out}' already holds a run; pass --resume to continue it or choose a new --out folder.")
+        if m.lora_rank > 0 and not tc.init:
+            raise UserError("model.lora_rank > 0 freezes the backbone, so it needs train.init (--init CKPT) to start "
+                            "from trained weights; set --init or use model.lora_rank=0 for full training.")
         normalizer = data.Normalizer.from_episodes(train_files)
 
-    m = cfg.model
+    dist = _Dist(device)
+    if dist.enabled and device.type == "cuda":
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.cuda.set_device(device)
     train_ds = data.EpisodeDataset(train_files, normalizer, m.horizon, m.tactile_history, m.forecast_offsets)
     val_ds = data.EpisodeDataset(val_files, normalizer, m.horizon, m.tactile_history, m.forecast_offsets) if val_files else None
 
     torch.manual_seed(tc.seed)  # parameter initialization
     model = ForeTacVLA(cfg)
     if tc.init and ck is None:
-        init = foretac.read_checkpoint(tc.init)
-        loaded, fresh = model.load_init(init["model"])
+        loaded, fresh = model.load_init(foretac.read_checkpoint(tc.init)["model"])
         if dist.main:
             print(f"initialized {len(loaded)} tensors from {tc.init}; {len(fresh)} start fresh (new modules, LoRA adapters)")
     model.to(device)
     opt = _make_optimizer(model, tc)
-    gen = torch.Generator(device=device).manual_seed(tc.seed * 1000 + dist.rank)  # flow time + noise draws
+    gen = torch.Generator(device=device)  # flow time + noise draws, reseeded every step (step_seed)
     step, best = 0, float("inf")
     if ck is not None:
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
-        gen.set_state(ck["extra"]["generator"])
         step, best = ck["step"], ck["extra"].get("best_val", float("inf"))
     ddp = torch.nn.parallel.DistributedDataParallel(model) if dist.enabled else model
     norm_state = normalizer.state_dict()
+    data_seeds = sorted({int(e["seed"]) for e in meta["episodes"]})
 
     def save(path: Path, at: int) -> None:
-        extra = {"generator": gen.get_state(), "best_val": best, "variant": m.variant,
+        extra = {"best_val": best, "variant": m.variant, "data": str(data_dir), "data_seeds": data_seeds,
+                 "sim_config": json.dumps(meta.get("sim_config")), "condition": str(meta.get("condition")),
                  "train_files": [str(f) for f in train_files], "val_files": [str(f) for f in val_files]}
         foretac.save_checkpoint(path, model, cfg, norm_state, at, opt.state_dict(), extra)
 
@@ -177,22 +209,30 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
     end = min(tc.steps, stop_at) if stop_at is not None else tc.steps
     t_start, samples, last_metrics, val = time.perf_counter(), 0, {}, {}
     bar = tqdm(total=end, initial=step, desc=f"train {m.variant}", unit="step", disable=not (progress and dist.main))
+    interrupted = []  # Ctrl-C is honoured at a step boundary, so the saved step is a whole one
+    old_handler = None
+    if threading.current_thread() is threading.main_thread():
+        old_handler = signal.signal(signal.SIGINT, lambda *_: interrupted.append(True))
     model.train()
     try:
-        while step < end:
+        while step < end and not interrupted:
             frac = step / tc.steps
             for group in opt.param_groups:
                 group["lr"] = lr_at(step, tc)
+            gen.manual_seed(step_seed(tc.seed, dist.rank, step))
             t0 = time.perf_counter()
             batch = to_device(train_ds.get_batch(next(batches)), device)
             t_data = time.perf_counter() - t0
             loss, metrics = ddp(batch, frac, gen)  # == model.loss(...); through DDP when distributed
-            if not torch.isfinite(loss):
+            if not dist.all_finite(loss):
                 raise UserError(f"the loss became {loss.item()} at step {step}; the last good checkpoint "
                                 f"'{last_path}' is kept; lower train.lr or check the data.")
             opt.zero_grad(set_to_none=True)
             loss.backward()
             gnorm = torch.nn.utils.clip_grad_norm_(_trainable(model), tc.grad_clip)
+            if not torch.isfinite(gnorm):  # gradients are all-reduced, so every rank sees the same norm
+                raise UserError(f"the gradients became {float(gnorm)} at step {step}; the last good checkpoint "
+                                f"'{last_path}' is kept; lower train.lr or check the data.")
             opt.step()
             step += 1
             samples += len(batch["instruction"]) * dist.world
@@ -206,7 +246,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
                 bar.set_postfix(loss=f"{metrics['loss']:.3f}", act=f"{metrics['action_loss']:.3f}",
                                 fc=f"{metrics['forecast_loss']:.4f}", sps=f"{samples / dt:.0f}")
             if val_ds is not None and (step % tc.val_every == 0 or step == end):
-                val = {k: dist.mean(v) for k, v in validate(model, val_ds, cfg, device, step / tc.steps).items()}
+                val = {k: dist.mean(v) for k, v in validate(model, val_ds, cfg, device).items()}
                 if dist.main:
                     _append_jsonl(log_path, {"step": step, **{k: round(v, 6) for k, v in val.items()}})
                     if val["val_loss"] < best:
@@ -215,19 +255,22 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
             if dist.main and (step % tc.ckpt_every == 0 or step == end):
                 save(last_path, step)
             bar.update(1)
-    except KeyboardInterrupt:
-        if dist.main and step > 0:
-            save(last_path, step)
-            print(f"\ninterrupted at step {step}; saved {last_path}; rerun with --resume to continue.")
-        raise
+        if interrupted:
+            if dist.main:
+                save(last_path, step)
+                print(f"\ninterrupted at step {step}; saved {last_path}; rerun with --resume to continue.")
+            raise KeyboardInterrupt
     finally:
+        if old_handler is not None:
+            signal.signal(signal.SIGINT, old_handler)
         bar.close()
         train_ds.close()
         if val_ds is not None:
             val_ds.close()
-    dist.barrier()
+    dist.check_in_sync(model)
     wall = time.perf_counter() - t_start
     summary = {"variant": m.variant, "step": step, "steps": tc.steps, "wall_s": round(wall, 1),
+               "world_size": dist.world, "global_batch": tc.batch_size * dist.world,
                "samples_per_s": round(samples / max(wall, 1e-9), 1), "train_episodes": len(train_files),
                "val_episodes": len(val_files), **{k: round(v, 6) for k, v in last_metrics.items()},
                **{k: round(v, 6) for k, v in val.items()}, "last": str(last_path),
@@ -260,6 +303,8 @@ class Policy:
     """
 
     def __init__(self, model: ForeTacVLA, normalizer: data.Normalizer, replan: int, device: torch.device, seed: int = 0):
+        if not 1 <= replan <= model.cfg.horizon:
+            raise UserError(f"replan {replan} must lie between 1 and the model's chunk horizon {model.cfg.horizon}.")
         self.model, self.normalizer, self.replan, self.device = model.eval(), normalizer, replan, device
         self.gen = torch.Generator(device=device)
         self.seed = seed
@@ -296,12 +341,12 @@ class Policy:
         batch = self._batch(obs)  # updates the tactile history at every step
         if self.chunk is None or self.i >= self.replan:
             with torch.inference_mode():
-                a = self.model.sample_actions(batch, generator=self.gen)[0]  # [H, A] normalized
-                if self.model.cfg.uses_forecast:
-                    self.forecasts.append((self.t, self.model.forecast(batch)[0].cpu().numpy()))
-            self.chunk = self.normalizer.unnormalize_actions(a.cpu().numpy())  # [H, A] raw
+                a, future = self.model.sample_with_forecast(batch, generator=self.gen)  # [1, H, A], [1, O, F, 7, 4]
+            if future is not None:
+                self.forecasts.append((self.t, future[0].cpu().numpy()))
+            self.chunk = self.normalizer.unnormalize_actions(a[0].cpu().numpy())  # [H, A] raw
             self.i = 0
-        action = self.chunk[min(self.i, len(self.chunk) - 1)]
+        action = self.chunk[self.i]
         self.i += 1
         self.t += 1
         return np.asarray(action, np.float64)
@@ -319,7 +364,7 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
 
 
 def eval_seed(base: int, task_index: int, trial: int) -> int:
-    """Evaluation seeds: `base` (default 1,000,000) + 10,000·task + trial, far above collection seeds."""
+    """Evaluation seeds: `base` (default 10⁹) + 10,000·task + trial; `evaluate` refuses any that the training data used."""
     return base + 10_000 * task_index + trial
 
 
@@ -330,6 +375,36 @@ def forecast_errors(forecasts: list[tuple[int, np.ndarray]], tactile: np.ndarray
     rows = [np.abs(pred - tactile[[t + o for o in offsets]]).mean(axis=(1, 2, 3))
             for t, pred in forecasts if t + max(offsets) < T]
     return np.asarray(rows).reshape(-1, len(offsets))
+
+
+@torch.no_grad()
+def heldout_forecast_mae(model: ForeTacVLA, normalizer: data.Normalizer, files: Sequence[str | Path],
+                         device: torch.device, batch_size: int = 64, max_windows: int = 4096, seed: int = 0) -> dict | None:
+    """Forecast MAE on held-out episodes (paper Sec. IV-C): |T̂_{t+o} − T_{t+o}| in normalized tactile
+    units, averaged over taxels of both pads, per horizon and overall, over windows whose targets all
+    lie inside the episode (no clamped targets). At most `max_windows` windows, drawn with `seed`.
+    -> {"mean", "per_horizon", "windows", "episodes"} or None when there are no such windows."""
+    c = model.cfg
+    files = [Path(f) for f in files if Path(f).is_file()]
+    if not c.uses_forecast or not files:
+        return None
+    ds = data.EpisodeDataset(files, normalizer, c.horizon, c.tactile_history, c.forecast_offsets)
+    try:
+        ep, t = ds.locate(np.arange(len(ds)))
+        rows = np.flatnonzero(t + max(c.forecast_offsets) < ds.lengths[ep])
+        if len(rows) == 0:
+            return None
+        if len(rows) > max_windows:
+            rows = np.sort(np.random.default_rng(seed).choice(rows, max_windows, replace=False))
+        total = np.zeros(len(c.forecast_offsets))
+        for i in range(0, len(rows), batch_size):
+            batch = to_device(ds.get_batch(rows[i:i + batch_size]), device)
+            err = (model.forecast(batch) - batch["tactile_future"].float()).abs()  # [B, O, F, 7, 4]
+            total += err.mean(dim=(2, 3, 4)).sum(0).double().cpu().numpy()
+    finally:
+        ds.close()
+    per_h = total / len(rows)
+    return {"mean": float(per_h.mean()), "per_horizon": per_h.tolist(), "windows": int(len(rows)), "episodes": len(files)}
 
 
 def rollout(env: Any, policy: Policy, seed: int, record: bool = False) -> dict:
@@ -385,8 +460,19 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
 
     dev = foretac.resolve_device(device)
     policy = Policy.from_checkpoint(ckpt, dev, replan)
-    cfg = foretac.from_dict(Config, foretac.read_checkpoint(ckpt)["config"])
+    ck = foretac.read_checkpoint(ckpt)
+    cfg = foretac.from_dict(Config, ck["config"])
     base = cfg.eval.seed if seed is None else seed
+    seeds = {task: [eval_seed(base, sim.TASKS.index(task) if task in sim.TASKS else ti, k) for k in range(trials)]
+             for ti, task in enumerate(tasks)}
+    used = set(ck["extra"].get("data_seeds", [])) & {s for v in seeds.values() for s in v}
+    if used:
+        raise UserError(f"evaluation seed {min(used)} was used to collect the training data; pass a --seed far from "
+                        f"the collection seeds (default {foretac.EvalConfig().seed}).")
+    sim_cfg = None
+    if make_env is None and ck["extra"].get("sim_config") not in (None, "null"):
+        sim_cfg = foretac.from_dict(sim.SimConfig, json.loads(ck["extra"]["sim_config"]), prefix="sim_config")
+    run_id = {"ckpt": str(ckpt), "ckpt_step": int(ck["step"]), "condition": condition, "replan": policy.replan}
     out = Path(out_dir)
     log = out / "episodes.jsonl"
     done = {}
@@ -396,7 +482,7 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
                 r = json.loads(line)
             except json.JSONDecodeError:
                 continue  # a line cut by a crash: that episode runs again
-            if r.get("ckpt") == str(ckpt) and r.get("condition") == condition:
+            if all(r.get(k) == v for k, v in run_id.items()):
                 done[(r["task"], r["seed"])] = r
     offsets = cfg.model.forecast_offsets
     rows, errs = [], []
@@ -404,18 +490,18 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
     bar = tqdm(total=total, desc=f"eval {cfg.model.variant}", unit="ep", disable=not progress)
     for ti, task in enumerate(tasks):
         env = None
-        for trial in range(trials):
-            s = eval_seed(base, sim.TASKS.index(task) if task in sim.TASKS else ti, trial)
+        for s in seeds[task]:
             if (task, s) in done:
                 rows.append(done[(task, s)])
                 bar.update(1)
                 continue
             if env is None:
-                env = make_env(task) if make_env else sim.Env(task, condition=condition, image_size=cfg.model.image_size)
+                env = make_env(task) if make_env else sim.Env(task, condition=condition, image_size=cfg.model.image_size,
+                                                              config=sim_cfg)
             t0 = time.perf_counter()
             r = rollout(env, policy, s, record=record_dir is not None)
             e = forecast_errors(policy.forecasts, r["tactile"], offsets) if cfg.model.uses_forecast else np.zeros((0, 4))
-            rec = {"ckpt": str(ckpt), "variant": cfg.model.variant, "task": task, "condition": condition, "seed": s,
+            rec = {**run_id, "variant": cfg.model.variant, "task": task, "seed": s,
                    "success": r["success"], "steps": r["steps"], "wall_s": round(time.perf_counter() - t0, 2),
                    "forecast_mae": e.mean(0).tolist() if len(e) else None, "forecast_n": int(len(e)),
                    "info": {k: v for k, v in r["info"].items() if isinstance(v, (bool, int, float, str))}}
@@ -429,6 +515,9 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
             env.close()
     bar.close()
     results = summarize(rows, tasks, cfg.model.variant, condition, str(ckpt))
+    heldout = heldout_forecast_mae(policy.model, policy.normalizer, ck["extra"].get("val_files", []), dev)
+    if heldout is not None:
+        results["forecast_mae_heldout"] = heldout
     atomic_write_text(out / "results.json", json.dumps(results, indent=2))
     return results
 
@@ -450,24 +539,28 @@ def summarize(rows: list[dict], tasks: Sequence[str], variant: str, condition: s
     if fm:
         w = np.array([n for _, n in fm], np.float64)
         per_h = (np.array([m for m, _ in fm]) * w[:, None]).sum(0) / w.sum()
-        res["forecast_mae"] = {"mean": float(per_h.mean()), "per_horizon": per_h.tolist(), "forecasts": int(w.sum())}
+        res["forecast_mae_rollout"] = {"mean": float(per_h.mean()), "per_horizon": per_h.tolist(), "forecasts": int(w.sum())}
     return res
 
 
 def format_table(results: Sequence[dict]) -> str:
     """A Table-I-like text table: successes/trials per task and the average with its 95 % interval."""
     tasks = list(results[0]["tasks"])
-    head = f"{'variant':<16}{'condition':<11}" + "".join(f"{t:>10}" for t in tasks) + f"{'average':>10}  95% CI"
+    head = f"{'variant':<16}{'condition':<11}" + "".join(f"{t:>13}" for t in tasks) + f"{'average':>14}"
     lines = [head, "-" * len(head)]
     for r in results:
-        cells = "".join(f"{r['tasks'][t]['successes']:>7}/{r['tasks'][t]['trials']:<2}" for t in tasks)
+        cells = "".join(f"{str(r['tasks'][t]['successes']) + '/' + str(r['tasks'][t]['trials']):>13}" for t in tasks)
         a = r["average"]
-        lines.append(f"{r['variant']:<16}{r['condition']:<11}{cells}{100 * a['rate']:>9.1f}%  "
-                     f"[{100 * a['ci95'][0]:.1f}, {100 * a['ci95'][1]:.1f}]")
-        if "forecast_mae" in r:
-            f = r["forecast_mae"]
-            lines.append(f"{'':<27}forecast MAE {f['mean']:.2e} (per horizon "
-                         + ", ".join(f"{x:.2e}" for x in f["per_horizon"]) + f"; {f['forecasts']} forecasts)")
+        lines.append(f"{r['variant']:<16}{r['condition']:<11}{cells}{100 * a['rate']:>13.1f}%")
+        ci = "".join(f"{'[' + str(round(100 * r['tasks'][t]['ci95'][0])) + ', ' + str(round(100 * r['tasks'][t]['ci95'][1])) + ']':>13}"
+                     for t in tasks)
+        lines.append(f"{'  95% Wilson CI (%)':<27}{ci}{'[' + str(round(100 * a['ci95'][0])) + ', ' + str(round(100 * a['ci95'][1])) + ']':>14}")
+        for key, what, unit in (("forecast_mae_heldout", "held-out episodes", "windows"), ("forecast_mae_rollout", "rollouts", "forecasts")):
+            if key in r:
+                f = r[key]
+                n = f.get("windows", f.get("forecasts"))
+                lines.append(f"  forecast MAE on {what}: {f['mean']:.2e} (+5/+10/+15/+20: "
+                             + ", ".join(f"{x:.2e}" for x in f["per_horizon"]) + f"; {n} {unit})")
     return "\n".join(lines)
 
 

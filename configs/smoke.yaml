@@ -25,3 +25,5 @@ train:
   val_every: 10
   ckpt_every: 10
   val_batches: 1
+eval:
+  replan: 4

@@ -133,6 +133,28 @@ def test_curriculum_ground_truth_then_prediction(variant):
     assert abs(m2["forecast_loss"] - m3["forecast_loss"]) > 1e-6
 
 
+@pytest.mark.parametrize("variant", FORECAST_VARIANTS)
+def test_forecast_loss_targets_change_from_the_current_frame(variant):
+    """forecast_loss = mean (ΔT̂ − (T_{t+o} − T_t))², with T_t the *last* frame of the history (Eq. 6-7)."""
+    model = make_model(variant).train()
+    batch = make_batch(model.cfg)
+    seen = {}
+    model.forecaster.register_forward_hook(lambda m, inp, out: seen.update(delta=out))
+    _, metrics = loss_with(model, batch, 0.9)
+    target = batch["tactile_future"] - batch["tactile"][:, -1:]
+    assert metrics["forecast_loss"] == pytest.approx((seen["delta"] - target).pow(2).mean().item(), rel=1e-5)
+    wrong = batch["tactile_future"] - batch["tactile"][:, :1]
+    assert metrics["forecast_loss"] != pytest.approx((seen["delta"] - wrong).pow(2).mean().item(), rel=1e-3)
+
+
+def test_sample_with_forecast_matches_the_separate_doors():
+    model = make_model("foretac").eval()
+    batch = make_batch(model.cfg)
+    a, f = model.sample_with_forecast(batch, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(a, sample(model, batch)) and torch.allclose(f, model.forecast(batch))
+    assert make_model("vla").eval().sample_with_forecast(batch)[1] is None
+
+
 def test_forecast_shape_and_errors():
     model = make_model("foretac").eval()
     batch = make_batch(model.cfg)

@@ -112,6 +112,31 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(dataset, tmp_path, monkey
     assert ck["step"] == 4 and all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point())
 
 
+def test_nonfinite_gradients_stop_before_the_weights_change(dataset, tmp_path, monkeypatch):
+    cfg = smoke_cfg("train.steps=8", "train.ckpt_every=2")
+    real = foretac.ForeTacVLA.loss
+    calls = {"n": 0}
+
+    def poisoned(self, batch, progress, generator=None):
+        calls["n"] += 1
+        loss, m = real(self, batch, progress, generator)
+        if calls["n"] == 4:  # finite loss, infinite gradient
+            x = sum(p.sum() for p in self.parameters() if p.requires_grad)
+            loss = loss + torch.sqrt(x - x.detach())  # value 0, gradient d sqrt(u)/du at u=0: inf
+        return loss, m
+
+    monkeypatch.setattr(foretac.ForeTacVLA, "loss", poisoned)
+    with pytest.raises(UserError, match="gradients became"):
+        pipeline.train(dataset, tmp_path / "g", cfg, progress=False)
+    ck = foretac.read_checkpoint(tmp_path / "g" / "last.pt")
+    assert ck["step"] == 2 and all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point())
+
+
+def test_lora_needs_an_init_checkpoint(dataset, tmp_path):
+    with pytest.raises(UserError, match="train.init"):
+        pipeline.train(dataset, tmp_path / "l", smoke_cfg("model.lora_rank=2"), progress=False)
+
+
 def test_lora_init_from_checkpoint(dataset, tmp_path):
     pipeline.train(dataset, tmp_path / "base", smoke_cfg("train.steps=4", "model.variant=vla"), progress=False)
     cfg = smoke_cfg("train.steps=4", f"train.init={tmp_path / 'base' / 'last.pt'}", "model.lora_rank=2")
@@ -139,9 +164,13 @@ def test_ddp_two_cpu_processes(dataset, tmp_path):
     assert r.stdout.count("trained foretac to step 6/6") == 1  # rank 0 reports, rank 1 stays quiet
     ck = foretac.read_checkpoint(out / "last.pt")
     assert ck["step"] == 6
-    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines() if "samples_per_s" in line]
-    # two ranks of batch 4 each: 8 samples per step
-    assert log[-1]["samples_per_s"] > 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["world_size"] == 2 and summary["global_batch"] == 8  # two ranks of batch 4
+    # train() ends by checking that both ranks hold identical weights (it raises otherwise), so a
+    # run without gradient all-reduce would have failed above; the weights also moved from init:
+    torch.manual_seed(foretac.load_config(SMOKE).train.seed)
+    init = foretac.ForeTacVLA(foretac.load_config(SMOKE)).state_dict()
+    assert any(not torch.equal(init[k], v) for k, v in ck["model"].items())
     model, _, _ = foretac.load_checkpoint(out / "last.pt")
     assert model.cfg.variant == "foretac"
 
@@ -206,7 +235,9 @@ def test_policy_and_evaluate_resume(dataset, tmp_path):
     lines = (out / "episodes.jsonl").read_text().splitlines()
     assert len(lines) == 4 and res["average"]["trials"] == 4
     assert json.loads((out / "results.json").read_text()) == res
-    assert "forecast_mae" in res and len(res["forecast_mae"]["per_horizon"]) == 4
+    assert len(res["forecast_mae_rollout"]["per_horizon"]) == 4
+    held = res["forecast_mae_heldout"]  # on the checkpoint's validation episodes
+    assert held["episodes"] == 4 and held["windows"] == 4 * (30 - 20) and 0 < held["mean"] < 1
     # a rerun resumes: nothing is rolled out again
     res2 = pipeline.evaluate(ck, ["peg", "chip"], 2, out, make_env=lambda task: 1 / 0, progress=False, replan=5)
     assert res2 == res and len((out / "episodes.jsonl").read_text().splitlines()) == 4
@@ -225,9 +256,41 @@ def test_bench_trains_evaluates_and_reuses_finished_runs(dataset, tmp_path):
     assert (out / "vla" / "last.pt").stat().st_mtime_ns == stamp  # finished run reused, not retrained
 
 
-def test_eval_seeds_never_overlap_collection_seeds():
-    top_collect = data.attempt_seed(0, "wipe", data.ATTEMPTS_PER_TASK - 1)
+def test_eval_seeds_never_overlap_collection_seeds(dataset, tmp_path):
+    top_collect = data.attempt_seed(999, "wipe", data.ATTEMPTS_PER_TASK - 1)
     assert pipeline.eval_seed(foretac.EvalConfig().seed, 0, 0) > top_collect
+    # and a --seed that hits the training data's seeds is refused
+    pipeline.train(dataset, tmp_path / "s", smoke_cfg("train.steps=2"), progress=False)
+    with pytest.raises(UserError, match="used to collect the training data"):
+        pipeline.evaluate(tmp_path / "s" / "last.pt", ["peg"], 2, tmp_path / "ev", seed=1000,
+                          make_env=lambda task: _LineEnv(), progress=False)
+
+
+def test_policy_keeps_tactile_history_and_executes_the_chunk_in_order(dataset, tmp_path, monkeypatch):
+    pipeline.train(dataset, tmp_path / "p", smoke_cfg("train.steps=2"), progress=False)
+    policy = pipeline.Policy.from_checkpoint(tmp_path / "p" / "last.pt", torch.device("cpu"), replan=3)
+    K, H = policy.model.cfg.tactile_history, policy.model.cfg.horizon
+    seen = []
+
+    def fake_sample(batch, generator=None):  # chunk row i holds i + 10·query in every dim (normalized)
+        seen.append(batch["tactile"][0].clone())
+        q = len(seen) - 1
+        return (torch.arange(H, dtype=torch.float32)[None, :, None].expand(1, H, 7) * 0.01 + 0.1 * q,
+                torch.zeros(1, 4, 2, 7, 4))
+
+    monkeypatch.setattr(policy.model, "sample_with_forecast", fake_sample)
+    frames = [np.full((2, 7, 4), k / 10, np.float32) for k in range(7)]
+    obs = {"images": np.zeros((2, 3, 32, 32), np.uint8), "state": np.zeros(7, np.float32), "instruction": "x"}
+    acts = [policy.act({**obs, "tactile": f}) for f in frames]
+    expect = [policy.normalizer.unnormalize_actions(np.full(7, 0.01 * (k % 3) + 0.1 * (k // 3), np.float32)) for k in range(7)]
+    assert np.allclose(acts, expect, atol=1e-6)
+    assert len(seen) == 3  # queried at steps 0, 3, 6
+    hist = seen[2].numpy()  # at step 6: frames 0 (repeated) .. 6
+    want = np.stack([frames[0]] * (K - 7) + frames)
+    assert np.array_equal(hist, want)
+    assert [t for t, _ in policy.forecasts] == [0, 3, 6]
+    with pytest.raises(UserError, match="replan"):
+        pipeline.Policy(policy.model, policy.normalizer, H + 1, torch.device("cpu"))
 
 
 # ---------------------------------------------------------------------------------------------
