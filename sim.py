@@ -1307,7 +1307,7 @@ def run_experts(tasks=TASKS, modes=MODES, conditions=("normal",), trials: int = 
     return table
 
 
-def benchmark(steps: int = 600, task: str = "peg", image_size: int = 64, seed: int = 0, repeats: int = 3) -> dict:
+def benchmark(steps: int = 600, task: str = "peg", image_size: int = 64, seed: int = 0, repeats: int = 5) -> dict:
     """env.step rate with both cameras, the raw PyBullet bound on the same scene, and the rate without images.
 
     The actions are the oracle's, recorded first (untimed) so the timed loops do only stepping. The raw
