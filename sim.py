@@ -237,6 +237,14 @@ def ur_ik(p_tcp: np.ndarray, R: np.ndarray, q_seed: np.ndarray, iters: int = 30)
     return np.clip(q, JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
 
 
+def _quat_matrix(q) -> np.ndarray:
+    """3x3 rotation matrix of a PyBullet quaternion (x, y, z, w)."""
+    x, y, z, w = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
 def _cyl_inertia(m: float, r: float, h: float) -> tuple[float, float, float]:
     """Principal inertias (about the axis last) of a solid cylinder."""
     side = m * (3 * r * r + h * h) / 12
@@ -354,59 +362,63 @@ class TactilePads:
             p, q = pb.getBasePositionAndOrientation(body, physicsClientId=self.client)
         else:
             p, q = pb.getLinkState(body, link, physicsClientId=self.client)[:2]
-        return np.array(p), np.array(pb.getMatrixFromQuaternion(q)).reshape(3, 3)
+        return np.array(p), _quat_matrix(q)
 
-    def _ray_entry(self, O: np.ndarray, D: np.ndarray, touching: set) -> np.ndarray:
-        """Distance along each ray (origins O [N, 3], unit directions D [N, 3]) to the first surface of the
-        touching bodies' boxes and cylinders; inf where a ray meets none."""
+    def _ray_entry(self, O: np.ndarray, D: np.ndarray, P: np.ndarray, R: np.ndarray, touching: set) -> np.ndarray:
+        """Distance along each ray (origins O [N, 3], unit directions D [N, 3], in a frame with world pose
+        (P, R)) to the first surface of the touching bodies' boxes and cylinders; inf where none."""
         best = np.full(len(O), np.inf)
         for body, link in touching:
-            P, Rb = self._com_pose(body, link)
+            Pb, Rb = self._com_pose(body, link)
             for gtype, dims, lp, lR in self._shape_list(body, link):
-                Rs, ps = Rb @ lR, P + Rb @ lp
-                o, d = (O - ps) @ Rs, D @ Rs  # [N, 3] each, in the shape frame
-                d = np.where(np.abs(d) < 1e-12, 1e-12, d)
+                Rs = R.T @ (Rb @ lR)  # shape frame in the ray frame
+                o = (O - R.T @ (Pb + Rb @ lp - P)) @ Rs  # [N, 3] ray origins in the shape frame
+                ds = D @ Rs  # [N, 3]
+                ds = np.where(np.abs(ds) < 1e-12, 1e-12, ds)
                 if gtype == pb.GEOM_BOX:  # slab test
                     h = dims / 2
-                    t1, t2 = (-h - o) / d, (h - o) / d  # [N, 3]
-                    t_in, t_out = np.minimum(t1, t2).max(1), np.maximum(t1, t2).min(1)
+                    t1, t2 = (-h - o) / ds, (h - o) / ds  # [N, 3]
+                    lo, hi = np.minimum(t1, t2), np.maximum(t1, t2)
+                    # max / min over the 3 axes written out: a reduction over a length-3 axis is 5x slower
+                    t_in = np.maximum(np.maximum(lo[:, 0], lo[:, 1]), lo[:, 2])
+                    t_out = np.minimum(np.minimum(hi[:, 0], hi[:, 1]), hi[:, 2])
                 elif gtype == pb.GEOM_CYLINDER:  # side (quadratic in the xy plane) and the two caps
                     hl, r = dims[0] / 2, dims[1]
-                    a = d[:, 0] ** 2 + d[:, 1] ** 2
-                    b = 2 * (o[:, 0] * d[:, 0] + o[:, 1] * d[:, 1])
+                    a = ds[:, 0] ** 2 + ds[:, 1] ** 2
+                    b = 2 * (o[:, 0] * ds[:, 0] + o[:, 1] * ds[:, 1])
                     c = o[:, 0] ** 2 + o[:, 1] ** 2 - r * r
                     disc = b * b - 4 * a * c
                     sq = np.sqrt(np.maximum(disc, 0.0))
                     s_in = np.where(disc >= 0, (-b - sq) / (2 * a), np.inf)
                     s_out = np.where(disc >= 0, (-b + sq) / (2 * a), -np.inf)
-                    z1, z2 = (-hl - o[:, 2]) / d[:, 2], (hl - o[:, 2]) / d[:, 2]
+                    z1, z2 = (-hl - o[:, 2]) / ds[:, 2], (hl - o[:, 2]) / ds[:, 2]
                     t_in, t_out = np.maximum(s_in, np.minimum(z1, z2)), np.minimum(s_out, np.maximum(z1, z2))
                 else:  # only primitive boxes and cylinders are built in this cell
                     continue
-                hit = (t_in <= t_out) & (t_out >= 0.0)
-                best = np.where(hit, np.minimum(best, t_in), best)
+                best = np.where((t_in <= t_out) & (t_out >= 0.0), np.minimum(best, t_in), best)
         return best
 
     def read(self, rng: np.random.Generator | None) -> np.ndarray:
         """Readings [2, 7, 4] (left, right) in [0, 1]."""
         out = np.zeros((2, self.ROWS, self.COLS), dtype=np.float32)
         R, C, S = self.ROWS, self.COLS, self.SUB
-        prox = self.cfg.tactile_proximity
         cps = [pb.getContactPoints(bodyA=self.robot, linkIndexA=f, physicsClientId=self.client) for f in self.fingers]
         forces = [sum(c[9] for c in cp) for cp in cps]
-        active = [k for k in range(2) if forces[k] > 0]
-        if active:  # one batch of rays for both pads, against every body touching either
-            origins, dirs = [], []
-            for k in active:
-                P, Rf = self._com_pose(self.robot, self.fingers[k])
-                start, direction = self.local[k]
-                origins.append(start @ Rf.T + P)
-                dirs.append(np.broadcast_to(Rf @ direction, start.shape))
+        active = [k for k in (0, 1) if forces[k] > 0]
+        if active:
+            # one batch of rays for both pads, in the first active finger's frame (the fingers only translate
+            # relative to each other), against every body touching either pad
+            poses = [self._com_pose(self.robot, self.fingers[k]) for k in active]
+            P0, R0 = poses[0]
+            O = np.concatenate([self.local[k][0] + R0.T @ (p - P0) for k, (p, _) in zip(active, poses)])
+            D = np.repeat(np.stack([self.local[k][1] for k in active]), len(self.local[0][0]), axis=0)
             touching = {(c[2], c[4]) for k in active for c in cps[k]}
-            t = self._ray_entry(np.concatenate(origins), np.concatenate(dirs), touching).reshape(len(active), -1)
+            t = self._ray_entry(O, D, P0, R0, touching)
             s = t - self.back  # signed distance of the surface from the pad (negative: pressed into it)
-            w = np.where(t <= self.back + self.reach, np.clip((prox - s) / prox, 0.0, 3.0), 0.0)
-            w = w.reshape(len(active), R, S, C, S).sum((2, 4))  # [active, R, C]
+            prox = self.cfg.tactile_proximity
+            w = np.where(t <= self.back + self.reach, np.minimum(np.maximum((prox - s) / prox, 0.0), 3.0), 0.0)
+            w = w.reshape(len(active), R, S, C, S)
+            w = w[:, :, 0, :, 0] + w[:, :, 0, :, 1] + w[:, :, 1, :, 0] + w[:, :, 1, :, 1]  # [active, R, C]
             for i, k in enumerate(active):
                 wk = w[i] if w[i].sum() > 0 else self._rim_fallback(k, cps[k])  # rim contact missed by all rays
                 out[k] = forces[k] * wk / wk.sum() / self.cfg.taxel_full_scale
