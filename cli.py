@@ -259,7 +259,7 @@ def add_sim_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--trials", type=int, default=20, help="episodes per task, controller and condition (default: %(default)s)")
     p.add_argument("--tasks", default="peg,chip,cap,wipe", help="comma-separated tasks (default: %(default)s)")
     p.add_argument("--modes", default="oracle,nominal,tactile", help="comma-separated controllers (default: %(default)s)")
-    p.add_argument("--conditions", default="normal", help="comma-separated conditions of normal, low_light, clutter (default: %(default)s)")
+    p.add_argument("--conditions", default="normal,low_light,clutter", help="comma-separated conditions (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="episode i uses seed SEED + i (default: %(default)s)")
     p.add_argument("--out", default=None, help="also write the table as JSON to this file")
     p.set_defaults(func=cmd_experts)

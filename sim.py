@@ -21,11 +21,12 @@ Design choices
   full-scale force (2 N), clipped to [0, 1]. The pad's total normal force is PyBullet's contact force on the
   finger; it is spread over the real contact area with a 2x2 grid of rays per taxel cast from 3 mm inside
   the finger through the pad surface, against the primitive shapes of the bodies touching that finger
-  (analytic ray-box / ray-cylinder tests in numpy, ~20x cheaper than PyBullet's rayTestBatch): a ray whose
-  hit lies within `tactile_proximity` (1 mm) of the surface, or behind it, gets a weight growing linearly
-  with penetration, and each taxel gets the force share of its rays' weights. This is zero without
-  contact, covers the whole touching face of a box (not its 4 contact points) and changes in small steps
-  (a quarter taxel) as an object slides. Optional Gaussian noise (`tactile_noise`, default off).
+  (analytic ray-box / ray-cylinder tests in numpy: ~0.1 ms per step, against 0.7-0.9 ms measured for
+  PyBullet's rayTestBatch): a ray whose hit lies within `tactile_proximity` (1 mm) of the surface, or
+  behind it, gets a weight growing linearly with penetration, and each taxel gets the force share of its
+  rays' weights. This is zero without contact, covers the whole touching face of a box (not its 4
+  contact points) and moves in steps of half a taxel (one sub-ray) as an object slides. Optional
+  Gaussian noise (`tactile_noise`, default off).
   Pads are normal-pressure only, like the TSF-85: shear (an object's weight, a twist) is not measured.
 - **Cameras.** External (fixed, global view) and wrist (on the gripper, looking along the fingers); RGB,
   default 64 x 64, tiny renderer without shadows or segmentation (the cheap path).
@@ -68,6 +69,11 @@ Design choices
   force-vs-depth slope on contact, then holds the press force with integral control on the imbalance.
 - **Friction.** Grasped parts and pads use PyBullet's friction anchors, which stop most of the creep that
   otherwise lets held objects slide out slowly; Bullet combines friction coefficients by multiplying.
+- **Fixed object values** (class constants of the tasks): peg 20 x 20 x 60 mm, 50 g, friction 0.3 (a
+  smooth machined part), hole block friction 0.3; chip 30 x 20 x 16 mm; tray 90 x 70 mm inside, 15 mm
+  walls; bottle 30 mm radius with a 14 mm neck, cap 18 mm radius x 20 mm, 20 g, friction 1.0 (ribbed);
+  eraser: 40 x 20 x 35 mm handle + 50 x 90 x 20 mm felt, 60 g, felt-board friction 0.24 (0.8 x 0.3);
+  board 320 x 200 mm, 0.5 kg; table friction 0.6. Object poses vary by +-2-4 cm per episode.
 - **Conditions** (paper Sec. IV-D): `low_light` scales the images by 0.3 and adds Gaussian noise (sigma 6
   grey levels, the gain noise of a dark scene); `clutter` adds 3-6 static task-irrelevant objects outside
   the task's working area. Neither changes the hidden variables or the success check.
@@ -324,7 +330,8 @@ class TactilePads:
     """Two 7x4 pressure arrays on the fingers' inner faces: contact force spread over the area touched by rays.
 
     Rays are cast in numpy against the primitive collision shapes (boxes, cylinders) of the bodies that
-    touch the finger, which is ~20x cheaper than PyBullet's rayTestBatch for the 2 x 112 short rays.
+    touch the finger: about 0.1 ms per step, against 0.7-0.9 ms for PyBullet's rayTestBatch on the same
+    2 x 112 rays.
     """
 
     ROWS, COLS, SUB = 7, 4, 2  # taxel grid and sub-rays per taxel side (2x2 rays per taxel)
