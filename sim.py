@@ -91,7 +91,27 @@ from dataclasses import dataclass
 from typing import Any, Callable, Iterator
 
 import numpy as np
-import pybullet as pb
+
+
+def _import_pybullet_quietly() -> Any:
+    """Import pybullet without its C-level "pybullet build time" banner on stderr, which would
+    otherwise precede every one-sentence error message of the command line."""
+    import sys
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        import pybullet
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+    return pybullet
+
+
+pb = _import_pybullet_quietly()
 
 TASKS = ("peg", "chip", "cap", "wipe")
 CONDITIONS = ("normal", "low_light", "clutter")

@@ -89,6 +89,6 @@ def test_bad_input_exits_2_with_one_sentence(pipeline_run, tmp_path):
     for args in cases:
         r = run(*args, timeout=120)
         assert r.returncode == 2, (args, r.stderr[-1500:])
-        lines = [x for x in r.stderr.splitlines() if x.strip() and not x.startswith("pybullet build time")]
+        lines = [x for x in r.stderr.splitlines() if x.strip()]
         assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in r.stderr, (args, r.stderr)
     assert not (tmp_path / "o").exists()
