@@ -95,41 +95,40 @@ def test_resume_refuses_a_different_config(dataset, tmp_path):
         pipeline.train(dataset, tmp_path / "none", smoke_cfg(), resume=True, progress=False)
 
 
-def test_nan_loss_stops_and_keeps_last_good_checkpoint(dataset, tmp_path, monkeypatch):
-    cfg = smoke_cfg("train.steps=12", "train.ckpt_every=4")
+def poison_loss(monkeypatch, at_call: int, poison) -> None:
+    """Make the `at_call`-th call of ForeTacVLA.loss return `poison(model, loss)` instead of the loss."""
     real = foretac.ForeTacVLA.loss
     calls = {"n": 0}
 
     def poisoned(self, batch, progress, generator=None):
         calls["n"] += 1
         loss, m = real(self, batch, progress, generator)
-        return (loss * float("nan"), m) if calls["n"] == 7 else (loss, m)
+        return (poison(self, loss) if calls["n"] == at_call else loss), m
 
     monkeypatch.setattr(foretac.ForeTacVLA, "loss", poisoned)
+
+
+def assert_good_checkpoint_at(path: Path, step: int) -> None:
+    ck = foretac.read_checkpoint(path)
+    assert ck["step"] == step and all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point())
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(dataset, tmp_path, monkeypatch):
+    poison_loss(monkeypatch, 7, lambda model, loss: loss * float("nan"))
     with pytest.raises(UserError, match="nan at step 6"):
-        pipeline.train(dataset, tmp_path / "n", cfg, progress=False)
-    ck = foretac.read_checkpoint(tmp_path / "n" / "last.pt")
-    assert ck["step"] == 4 and all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point())
+        pipeline.train(dataset, tmp_path / "n", smoke_cfg("train.steps=12", "train.ckpt_every=4"), progress=False)
+    assert_good_checkpoint_at(tmp_path / "n" / "last.pt", 4)
 
 
 def test_nonfinite_gradients_stop_before_the_weights_change(dataset, tmp_path, monkeypatch):
-    cfg = smoke_cfg("train.steps=8", "train.ckpt_every=2")
-    real = foretac.ForeTacVLA.loss
-    calls = {"n": 0}
+    def infinite_gradient(model, loss):  # value unchanged, gradient d sqrt(u)/du at u=0: inf
+        x = sum(p.sum() for p in model.parameters() if p.requires_grad)
+        return loss + torch.sqrt(x - x.detach())
 
-    def poisoned(self, batch, progress, generator=None):
-        calls["n"] += 1
-        loss, m = real(self, batch, progress, generator)
-        if calls["n"] == 4:  # finite loss, infinite gradient
-            x = sum(p.sum() for p in self.parameters() if p.requires_grad)
-            loss = loss + torch.sqrt(x - x.detach())  # value 0, gradient d sqrt(u)/du at u=0: inf
-        return loss, m
-
-    monkeypatch.setattr(foretac.ForeTacVLA, "loss", poisoned)
+    poison_loss(monkeypatch, 4, infinite_gradient)
     with pytest.raises(UserError, match="gradients became"):
-        pipeline.train(dataset, tmp_path / "g", cfg, progress=False)
-    ck = foretac.read_checkpoint(tmp_path / "g" / "last.pt")
-    assert ck["step"] == 2 and all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point())
+        pipeline.train(dataset, tmp_path / "g", smoke_cfg("train.steps=8", "train.ckpt_every=2"), progress=False)
+    assert_good_checkpoint_at(tmp_path / "g" / "last.pt", 2)
 
 
 def test_lora_needs_an_init_checkpoint(dataset, tmp_path):
