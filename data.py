@@ -668,6 +668,22 @@ class Normalizer:
         return cls(**vals, clip=float(d.get("clip", 1.5)), min_range=float(d.get("min_range", 1e-6)))
 
 
+def delta_chunk_stats(files: Sequence[str | os.PathLike], horizon: int, delta_dims: int, **kw: Any) -> Normalizer:
+    """Normalizer for delta actions: state statistics as usual, action statistics over every chunk
+    a_{t..t+L-1} with the first `delta_dims` dims taken relative to the state at t."""
+    eps = [load_episode(f, keys=("state", "actions")) for f in files]
+    if not eps:
+        raise UserError("no training episodes to compute normalization statistics from; collect some first.")
+    chunks = []
+    for e in eps:
+        T = len(e["state"])
+        _, _, act, _ = window_indices(T, np.arange(T), 1, (0,), horizon)  # act [T, L]
+        a = e["actions"][act].copy()  # [T, L, A]
+        a[..., :delta_dims] -= e["state"][:, None, :delta_dims]
+        chunks.append(a.reshape(-1, a.shape[-1]))
+    return Normalizer.fit(np.concatenate([e["state"] for e in eps]), np.concatenate(chunks), **kw)
+
+
 # ---------------------------------------------------------------------------------------------
 # train / validation split
 # ---------------------------------------------------------------------------------------------
@@ -824,8 +840,13 @@ class EpisodeDataset:
     """
 
     def __init__(self, files: Sequence[str | os.PathLike], normalizer: Normalizer, horizon: int = 20,
-                 history: int = 10, offsets: Sequence[int] = (5, 10, 15, 20), cache_dir: str | os.PathLike | None = None):
+                 history: int = 10, offsets: Sequence[int] = (5, 10, 15, 20), cache_dir: str | os.PathLike | None = None,
+                 delta_dims: int = 0):
+        """`delta_dims` > 0: the first `delta_dims` action dims of every chunk are made relative to the
+        state at t (openpi's delta actions for joints) before normalization; `normalizer` must then
+        hold statistics of such chunks (`delta_chunk_stats`)."""
         self._fd, self._fd_pid = None, None  # image cache file, opened lazily by each process
+        self.delta_dims = int(delta_dims)
         files = [Path(f) for f in files]
         if not files:
             raise UserError("the dataset has no episode files; collect demonstrations first.")
@@ -846,7 +867,11 @@ class EpisodeDataset:
                             f"normalization statistics {normalizer.state_dim}/{normalizer.action_dim}; "
                             f"use statistics of the same dataset.")
         self.state = normalizer.normalize_state(state).astype(np.float32)  # [N, S]
-        self.actions = normalizer.normalize_actions(actions).astype(np.float32)  # [N, A]
+        if self.delta_dims:
+            self._raw_state, self._raw_actions = state.astype(np.float32), actions.astype(np.float32)
+            self.actions = None  # normalized per chunk in _chunk
+        else:
+            self.actions = normalizer.normalize_actions(actions).astype(np.float32)  # [N, A]
         self.tactile = np.load(self.cache / "tactile.npy")  # [N, P, 7, 4]
 
     def __len__(self) -> int:
@@ -890,7 +915,7 @@ class EpisodeDataset:
             "state": torch.from_numpy(self.state[rows]),  # [B, S]
             "tactile": torch.from_numpy(self.tactile[start + hist]),  # [B, K, P, 7, 4]
             "tactile_future": torch.from_numpy(self.tactile[start + future]),  # [B, F, P, 7, 4]
-            "actions": torch.from_numpy(self.actions[start + act]),  # [B, L, A]
+            "actions": torch.from_numpy(self._chunk(start + act, rows)),  # [B, L, A]
             "actions_mask": torch.from_numpy(mask),  # [B, L] bool
         }
 
@@ -910,9 +935,17 @@ class EpisodeDataset:
             "state": torch.from_numpy(self.state[i].copy()),  # [S]
             "tactile": torch.from_numpy(self.tactile[s + hist]),  # [K, P, 7, 4]
             "tactile_future": torch.from_numpy(self.tactile[s + future]),  # [F, P, 7, 4]
-            "actions": torch.from_numpy(self.actions[s + act]),  # [L, A]
+            "actions": torch.from_numpy(self._chunk((s + act)[None], np.array([i]))[0]),  # [L, A]
             "actions_mask": torch.from_numpy(mask),  # [L]
         }
+
+    def _chunk(self, act_rows: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """Normalized action chunks [B, L, A] for global action rows [B, L] of samples at rows [B]."""
+        if not self.delta_dims:
+            return self.actions[act_rows]
+        a = self._raw_actions[act_rows].copy()  # [B, L, A]
+        a[..., :self.delta_dims] -= self._raw_state[rows, None, :self.delta_dims]
+        return self.normalizer.normalize_actions(a).astype(np.float32)
 
     def close(self) -> None:
         if self._fd is not None and self._fd_pid == os.getpid():

@@ -110,6 +110,8 @@ class ModelConfig:
     expert_width: int = 128  # E
     expert_layers: int = 2
     flow_steps: int = 10  # Euler steps at inference
+    delta_actions: bool = False  # predict joint targets relative to the current joints (openpi's delta
+    #   actions; the gripper stays absolute). Off by default: the paper's actions are absolute targets.
     # --- LoRA (Sec. III-D); 0 means full fine-tuning ---
     lora_rank: int = 0
     lora_alpha: float = 16.0

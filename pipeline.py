@@ -36,6 +36,9 @@ from foretac import Config, ForeTacVLA
 # =============================================================================================
 # training
 # =============================================================================================
+JOINTS = 6  # the first 6 action dims are joint targets (the 7th is the gripper), as in sim.py and robot.py
+
+
 def lr_at(step: int, cfg: foretac.TrainConfig) -> float:
     """Linear warmup over `warmup_steps` (at most a tenth of the run, so that a short run is not all
     warmup), then cosine decay from lr to min_lr_ratio·lr at `steps`."""
@@ -171,14 +174,17 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
         if m.lora_rank > 0 and not tc.init:
             raise UserError("model.lora_rank > 0 freezes the backbone, so it needs train.init (--init CKPT) to start "
                             "from trained weights; set --init or use model.lora_rank=0 for full training.")
-        normalizer = data.Normalizer.from_episodes(train_files)
+        normalizer = (data.delta_chunk_stats(train_files, m.horizon, JOINTS) if m.delta_actions
+                      else data.Normalizer.from_episodes(train_files))
 
     dist = _Dist(device)
     if dist.enabled and device.type == "cuda":
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
         torch.cuda.set_device(device)
-    train_ds = data.EpisodeDataset(train_files, normalizer, m.horizon, m.tactile_history, m.forecast_offsets)
-    val_ds = data.EpisodeDataset(val_files, normalizer, m.horizon, m.tactile_history, m.forecast_offsets) if val_files else None
+    dd = JOINTS if m.delta_actions else 0
+    train_ds = data.EpisodeDataset(train_files, normalizer, m.horizon, m.tactile_history, m.forecast_offsets, delta_dims=dd)
+    val_ds = (data.EpisodeDataset(val_files, normalizer, m.horizon, m.tactile_history, m.forecast_offsets, delta_dims=dd)
+              if val_files else None)
 
     torch.manual_seed(tc.seed)  # parameter initialization
     model = ForeTacVLA(cfg)
@@ -345,6 +351,8 @@ class Policy:
             if future is not None:
                 self.forecasts.append((self.t, future[0].cpu().numpy()))
             self.chunk = self.normalizer.unnormalize_actions(a[0].cpu().numpy())  # [H, A] raw
+            if self.model.cfg.delta_actions:  # joint targets were predicted relative to the joints now
+                self.chunk[:, :JOINTS] += np.asarray(obs["state"], np.float32)[:JOINTS]
             self.i = 0
         action = self.chunk[self.i]
         self.i += 1
@@ -388,7 +396,8 @@ def heldout_forecast_mae(model: ForeTacVLA, normalizer: data.Normalizer, files: 
     files = [Path(f) for f in files if Path(f).is_file()]
     if not c.uses_forecast or not files:
         return None
-    ds = data.EpisodeDataset(files, normalizer, c.horizon, c.tactile_history, c.forecast_offsets)
+    ds = data.EpisodeDataset(files, normalizer, c.horizon, c.tactile_history, c.forecast_offsets,
+                             delta_dims=JOINTS if c.delta_actions else 0)
     try:
         ep, t = ds.locate(np.arange(len(ds)))
         rows = np.flatnonzero(t + max(c.forecast_offsets) < ds.lengths[ep])

@@ -131,6 +131,34 @@ def test_nonfinite_gradients_stop_before_the_weights_change(dataset, tmp_path, m
     assert_good_checkpoint_at(tmp_path / "g" / "last.pt", 2)
 
 
+def test_delta_actions_round_trip_through_dataset_and_policy(dataset, tmp_path, monkeypatch):
+    files = data.metadata_files(data.read_metadata(dataset))
+    norm = data.delta_chunk_stats(files, 8, pipeline.JOINTS)
+    ds = data.EpisodeDataset(files, norm, horizon=8, delta_dims=pipeline.JOINTS, cache_dir=tmp_path / "c")
+    rows = np.array([0, 5, 29, 31, 60])
+    b = ds.get_batch(rows)
+    raw = norm.unnormalize_actions(b["actions"].numpy())  # [B, L, A], joints relative to the state at t
+    ep, t = ds.locate(rows)
+    for i, (e, tt) in enumerate(zip(ep, t)):
+        epd = data.load_episode(files[e])
+        T = len(epd["state"])
+        want = epd["actions"][np.minimum(np.arange(tt, tt + 8), T - 1)].copy()
+        want[:, :6] -= epd["state"][tt, :6]
+        assert np.allclose(raw[i], want, atol=1e-4)
+    item = ds[int(rows[2])]
+    assert torch.allclose(item["actions"], b["actions"][2])
+    ds.close()
+    # the policy adds the current joints back
+    pipeline.train(dataset, tmp_path / "d", smoke_cfg("train.steps=2", "model.delta_actions=true"), progress=False)
+    policy = pipeline.Policy.from_checkpoint(tmp_path / "d" / "last.pt", torch.device("cpu"), replan=2)
+    zero = torch.from_numpy(policy.normalizer.normalize_actions(np.zeros((1, 8, 7), np.float32)))
+    monkeypatch.setattr(policy.model, "sample_with_forecast", lambda batch, generator=None: (zero, None))
+    q = np.arange(7, dtype=np.float32) / 10
+    obs = {"images": np.zeros((2, 3, 32, 32), np.uint8), "state": q, "tactile": np.zeros((2, 7, 4), np.float32),
+           "instruction": "x"}
+    assert np.allclose(policy.act(obs)[:6], q[:6], atol=1e-4)
+
+
 def test_lora_needs_an_init_checkpoint(dataset, tmp_path):
     with pytest.raises(UserError, match="train.init"):
         pipeline.train(dataset, tmp_path / "l", smoke_cfg("model.lora_rank=2"), progress=False)
