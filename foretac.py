@@ -110,8 +110,9 @@ class ModelConfig:
     expert_width: int = 128  # E
     expert_layers: int = 2
     flow_steps: int = 10  # Euler steps at inference
-    delta_actions: bool = False  # predict joint targets relative to the current joints (openpi's delta
-    #   actions; the gripper stays absolute). Off by default: the paper's actions are absolute targets.
+    delta_actions: bool = True  # predict joint targets relative to the current joints (openpi's delta
+    #   actions; the gripper stays absolute). The paper does not say; on our first measured run (README)
+    #   foretac reached 7/80 with delta actions against 1/80 with absolute targets.
     # --- LoRA (Sec. III-D); 0 means full fine-tuning ---
     lora_rank: int = 0
     lora_alpha: float = 16.0

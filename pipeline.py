@@ -578,8 +578,8 @@ def format_table(results: Sequence[dict]) -> str:
 # =============================================================================================
 DEMO = {  # the shortest honest setting that shows the whole pipeline; see README "What the demo shows"
     "tasks": ("peg", "chip", "cap", "wipe"),
-    "episodes": 10,  # oracle demonstrations per task
-    "steps": 1500,  # optimizer steps at batch 32 with the default model
+    "episodes": 20,  # oracle demonstrations per task
+    "steps": 2000,  # optimizer steps at batch 32 with the default model
     "trials": 5,  # evaluation rollouts per task
     "variant": "foretac",
 }
@@ -681,8 +681,10 @@ def speed(config: str | Path, device: str = "auto", steps: int = 30, latency_cal
                     "env": "sim", "interrupted": False})
             data.index_folder(data_dir, env="sim", fps=data.FPS)
         files = data.metadata_files(data.read_metadata(data_dir))
-        norm = data.Normalizer.from_episodes(files)
-        ds = data.EpisodeDataset(files, norm, m.horizon, m.tactile_history, m.forecast_offsets, cache_dir=Path(tmp) / "cache")
+        dd = JOINTS if m.delta_actions else 0  # the same data path as `train`
+        norm = data.delta_chunk_stats(files, m.horizon, JOINTS) if dd else data.Normalizer.from_episodes(files)
+        ds = data.EpisodeDataset(files, norm, m.horizon, m.tactile_history, m.forecast_offsets,
+                                 cache_dir=Path(tmp) / "cache", delta_dims=dd)
         it = data.BatchSampler(len(ds), B, 0).iter_from(0)
         load = timed(lambda: ds.get_batch(next(it)), steps)
         pipe = timed(lambda: step(to_device(ds.get_batch(next(it)), dev)), steps)
@@ -734,6 +736,10 @@ def bench(data_dir: str | Path, out_dir: str | Path, variants: Sequence[str], co
     """
     out = Path(out_dir)
     report: dict[str, Any] = {"data": str(data_dir), "tasks": list(tasks), "trials": trials, "runs": {}}
+    if (out / "bench.json").exists():  # keep the variants of earlier bench calls into the same folder
+        old = json.loads((out / "bench.json").read_text())
+        if old.get("tasks") == list(tasks) and old.get("trials") == trials:
+            report["runs"] = old.get("runs", {})
     for v in variants:
         cfg = foretac.load_config(config, [f"model.variant={v}", f"device={device}", *overrides])
         run = out / v
@@ -749,7 +755,7 @@ def bench(data_dir: str | Path, out_dir: str | Path, variants: Sequence[str], co
             report["runs"][v] = entry
             report["peak_rss_mb"] = round(_peak_rss_mb(), 1)
             atomic_write_text(out / "bench.json", json.dumps(report, indent=2))
-    results = [e["eval"][c] for e in report["runs"].values() for c in conditions]
+    results = [e["eval"][c] for e in report["runs"].values() for c in conditions if c in e["eval"]]
     print(format_table(results))
     plot_bench(results, out / "bench.png")
     print(f"bench: {out / 'bench.json'}, {out / 'bench.png'}")

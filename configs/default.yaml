@@ -20,6 +20,7 @@ model:
   expert_width: 128
   expert_layers: 2
   flow_steps: 10
+  delta_actions: true
   lora_rank: 0
 train:
   steps: 3000

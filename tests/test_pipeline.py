@@ -279,8 +279,9 @@ def test_bench_trains_evaluates_and_reuses_finished_runs(dataset, tmp_path):
     assert set(rep["runs"]) == {"foretac", "vla"} and (out / "bench.png").stat().st_size > 1000
     assert json.loads((out / "bench.json").read_text())["runs"]["vla"]["eval"]["normal"]["average"]["trials"] == 1
     stamp = (out / "vla" / "last.pt").stat().st_mtime_ns
-    pipeline.bench(dataset, out, ["vla"], SMOKE, **kw)
+    rep = pipeline.bench(dataset, out, ["vla"], SMOKE, **kw)
     assert (out / "vla" / "last.pt").stat().st_mtime_ns == stamp  # finished run reused, not retrained
+    assert set(rep["runs"]) == {"foretac", "vla"}  # earlier variants stay in the report
 
 
 def test_eval_seeds_never_overlap_collection_seeds(dataset, tmp_path):
