@@ -72,6 +72,10 @@ class _Dist:
         torch.distributed.all_reduce(t)
         return float(t) / self.world
 
+    def barrier(self) -> None:
+        if self.enabled:
+            torch.distributed.barrier()
+
     def all_finite(self, x: torch.Tensor) -> bool:
         """True when `x` is finite on every rank (so that all ranks stop together, none hangs)."""
         ok = torch.isfinite(x.detach()).all().to(torch.float64).reshape(1).cpu()
@@ -182,9 +186,13 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
         torch.cuda.set_device(device)
     dd = JOINTS if m.delta_actions else 0
+    if dist.enabled and not dist.main:
+        dist.barrier()  # rank 0 builds the dataset caches first; two ranks building one cache would race
     train_ds = data.EpisodeDataset(train_files, normalizer, m.horizon, m.tactile_history, m.forecast_offsets, delta_dims=dd)
     val_ds = (data.EpisodeDataset(val_files, normalizer, m.horizon, m.tactile_history, m.forecast_offsets, delta_dims=dd)
               if val_files else None)
+    if dist.enabled and dist.main:
+        dist.barrier()
 
     torch.manual_seed(tc.seed)  # parameter initialization
     model = ForeTacVLA(cfg)

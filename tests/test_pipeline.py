@@ -180,14 +180,15 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_ddp_two_cpu_processes(dataset, tmp_path):
+def test_ddp_two_cpu_processes(tmp_path):
+    dataset = fakes.make_dataset(tmp_path / "demos", episodes_per_task=3, steps=30)  # no cache yet: ranks must not race
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MASTER_ADDR": "127.0.0.1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
            "--master_port", str(_free_port()), str(ROOT / "cli.py"), "train", "--data", str(dataset), "--out", str(out),
            "--config", str(SMOKE), "--steps", "6", "--device", "cpu", "--no-progress"]
     r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
-    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.returncode == 0, r.stderr[:4000]
     assert r.stdout.count("trained foretac to step 6/6") == 1  # rank 0 reports, rank 1 stays quiet
     ck = foretac.read_checkpoint(out / "last.pt")
     assert ck["step"] == 6
