@@ -202,6 +202,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
             print(f"initialized {len(loaded)} tensors from {tc.init}; {len(fresh)} start fresh (new modules, LoRA adapters)")
     model.to(device)
     opt = _make_optimizer(model, tc)
+    trainable = _trainable(model)
     gen = torch.Generator(device=device)  # flow time + noise draws, reseeded every step (step_seed)
     step, best = 0, float("inf")
     if ck is not None:
@@ -243,7 +244,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
                                 f"'{last_path}' is kept; lower train.lr or check the data.")
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            gnorm = torch.nn.utils.clip_grad_norm_(_trainable(model), tc.grad_clip)
+            gnorm = torch.nn.utils.clip_grad_norm_(trainable, tc.grad_clip)
             if not torch.isfinite(gnorm):  # gradients are all-reduced, so every rank sees the same norm
                 raise UserError(f"the gradients became {float(gnorm)} at step {step}; the last good checkpoint "
                                 f"'{last_path}' is kept; lower train.lr or check the data.")
@@ -326,7 +327,11 @@ class Policy:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: torch.device, replan: int | None = None) -> "Policy":
-        model, cfg, ck = foretac.load_checkpoint(path, device)
+        return cls.from_loaded(*foretac.load_checkpoint(path, device), device, replan)
+
+    @classmethod
+    def from_loaded(cls, model: ForeTacVLA, cfg: Config, ck: dict, device: torch.device, replan: int | None = None) -> "Policy":
+        """From the outputs of `foretac.load_checkpoint` (model, config, raw checkpoint)."""
         return cls(model, data.Normalizer.from_state_dict(ck["normalizer"]), replan or cfg.eval.replan, device)
 
     def reset(self, seed: int | None = None) -> None:
@@ -337,13 +342,16 @@ class Policy:
         self.t = 0
         self.gen.manual_seed(self.seed if seed is None else seed)
 
-    def _batch(self, obs: dict) -> dict:
-        K = self.model.cfg.tactile_history
+    def _remember(self, obs: dict) -> None:
+        """Append this step's tactile frame to the K-frame history (the first frame fills it at reset)."""
         tac = np.asarray(obs["tactile"], np.float32)  # [F, 7, 4]
         if not self.history:
-            self.history.extend([tac] * K)
+            self.history.extend([tac] * self.model.cfg.tactile_history)
         else:
             self.history.append(tac)
+
+    def _batch(self, obs: dict) -> dict:
+        """The model's observation batch of one: images, instruction, normalized state, tactile history."""
         state = self.normalizer.normalize_state(np.asarray(obs["state"], np.float32))  # [S]
         b = {"images": torch.from_numpy(np.ascontiguousarray(obs["images"]))[None],  # [1, V, C, H, W]
              "instruction": [obs["instruction"]],
@@ -352,10 +360,10 @@ class Policy:
         return to_device(b, self.device)
 
     def act(self, obs: dict) -> np.ndarray:
-        batch = self._batch(obs)  # updates the tactile history at every step
+        self._remember(obs)  # every step, so that the history has no gaps between queries
         if self.chunk is None or self.i >= self.replan:
             with torch.inference_mode():
-                a, future = self.model.sample_with_forecast(batch, generator=self.gen)  # [1, H, A], [1, O, F, 7, 4]
+                a, future = self.model.sample_with_forecast(self._batch(obs), generator=self.gen)  # [1, H, A], [1, O, F, 7, 4]
             if future is not None:
                 self.forecasts.append((self.t, future[0].cpu().numpy()))
             self.chunk = self.normalizer.unnormalize_actions(a[0].cpu().numpy())  # [H, A] raw
@@ -476,9 +484,8 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
     from tqdm import tqdm
 
     dev = foretac.resolve_device(device)
-    policy = Policy.from_checkpoint(ckpt, dev, replan)
-    ck = foretac.read_checkpoint(ckpt)
-    cfg = foretac.from_dict(Config, ck["config"])
+    model, cfg, ck = foretac.load_checkpoint(ckpt, dev)
+    policy = Policy.from_loaded(model, cfg, ck, dev, replan)
     base = cfg.eval.seed if seed is None else seed
     seeds = {task: [eval_seed(base, sim.TASKS.index(task) if task in sim.TASKS else ti, k) for k in range(trials)]
              for ti, task in enumerate(tasks)}
