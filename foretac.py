@@ -33,6 +33,8 @@ Design choices and deviations from the paper (each repeated where it is implemen
   the forecaster also learns what the policy needs).
 - LoRA adapters subclass `nn.Linear`, so base weights keep their names and a checkpoint without
   adapters loads into a model with them.
+- With `delta_actions` (default) the six joint targets of a chunk are predicted relative to the current
+  joints (openpi's delta actions; the paper does not say); data.py and pipeline.Policy convert.
 
 Tensor axis glossary (used in the shape comments):
     B  batch                     V  camera views (2: external, wrist)
