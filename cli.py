@@ -188,11 +188,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
     out = args.out or str(pathlib.Path(args.ckpt).parent / f"eval_{args.condition}")
     make_env = None
     if args.env == "real":
-        import robot
-
         import dataclasses
 
         import foretac
+        import robot
 
         size = foretac.from_dict(foretac.Config, foretac.read_checkpoint(args.ckpt)["config"]).model.image_size
         rcfg = dataclasses.replace(robot.load_robot_config(args.robot), image_size=(size, size))  # the model's size

@@ -46,13 +46,12 @@ Tensor axis glossary (used in the shape comments):
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 import re
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Sequence
+from typing import Literal, Sequence
 
 import torch
 import torch.nn as nn

@@ -20,16 +20,15 @@ import signal
 import threading
 import time
 from collections import deque
-from dataclasses import replace
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
 
 import data
 import foretac
-from common import UserError, atomic_write_text, to_dict
+from common import UserError, atomic_write_text
 from foretac import Config, ForeTacVLA
 
 
@@ -509,7 +508,7 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
             if all(r.get(k) == v for k, v in run_id.items()):
                 done[(r["task"], r["seed"])] = r
     offsets = cfg.model.forecast_offsets
-    rows, errs = [], []
+    rows = []
     total = len(tasks) * trials
     bar = tqdm(total=total, desc=f"eval {cfg.model.variant}", unit="ep", disable=not progress)
     for ti, task in enumerate(tasks):

@@ -5,7 +5,6 @@ Run: .venv/bin/python -m pytest tests/test_data.py -q
 """
 from __future__ import annotations
 
-import json
 import os
 import sys
 from pathlib import Path
