@@ -19,7 +19,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from common import UserError
+from common import UserError, parse_override
 
 VARIANTS = ("foretac", "vla", "film", "gate", "concat", "cross", "cross_forecast")  # = foretac.VARIANTS, without importing torch for --help
 
@@ -48,6 +48,8 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="base seed of the attempts")
     p.add_argument("--condition", default="normal", help="sim condition (see sim.CONDITIONS)")
     p.add_argument("--image-size", type=int, default=64, help="camera image height = width in sim")
+    p.add_argument("--sim-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="simulator setting (a sim.SimConfig field), e.g. pose_scale=0; eval reuses it")
     p.add_argument("--env", choices=("sim", "real"), default="sim", help="simulator oracle, or a person on the real cell")
     p.add_argument("--robot", default="configs/robot.yaml", help="robot config for --env real")
     p.add_argument("--mode", choices=("freedrive", "external"), default="freedrive",
@@ -140,8 +142,15 @@ def cmd_collect(args: argparse.Namespace) -> int:
         meta = data.index_folder(args.out, env="real", fps=cfg.control_hz)
         print(f"{len(meta['episodes'])} successful demonstrations indexed in {args.out}/{data.META_NAME}")
         return 0
+    sim_config = {}
+    for item in args.sim_set:
+        key, value = parse_override(item)
+        if len(key) != 1:
+            raise UserError(f"--sim-set '{item}' must name one sim.SimConfig field, e.g. pose_scale=0.")
+        sim_config[key[0]] = value
     summary = data.collect(tasks, args.episodes, args.out, workers=args.workers, seed=args.seed,
-                           condition=args.condition, image_size=args.image_size, progress=not args.no_progress)
+                           condition=args.condition, image_size=args.image_size, progress=not args.no_progress,
+                           sim_config=sim_config or None)
     print(f"{'task':<8}{'episodes':>10}{'attempts':>10}{'expert':>9}")
     for task, r in summary["tasks"].items():
         print(f"{task:<8}{r['episodes']:>10}{r['attempts']:>10}{r['success_rate']:>9.0%}")

@@ -26,6 +26,7 @@ Design choices:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import multiprocessing as mp
@@ -43,7 +44,7 @@ from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
-from common import UserError, atomic_path, atomic_write_text, to_dict
+from common import UserError, atomic_path, atomic_write_text, from_dict, to_dict
 
 FORMAT_VERSION = 1  # of the episode files and meta.json
 FPS = 60  # control rate of the sim and of the paper's demonstrations
@@ -252,27 +253,39 @@ def attempt_seed(seed: int, task: str, attempt: int) -> int:
     return seed * 10 * ATTEMPTS_PER_TASK + SEED_TASKS.index(task) * ATTEMPTS_PER_TASK + attempt
 
 
-def sim_env_factory(task: str, condition: str, image_size: int) -> tuple[Any, Any]:
-    """The simulator env of `task` and its oracle expert (the default `collect` factory)."""
+def sim_env_factory(task: str, condition: str, image_size: int, sim_config: dict | None = None) -> tuple[Any, Any]:
+    """The simulator env of `task` and its oracle expert (the default `collect` factory).
+
+    `sim_config` overrides fields of `sim.SimConfig` (e.g. {"pose_scale": 0.0}); see `sim_config_from`.
+    """
     import sim
 
-    env = sim.Env(task, condition=condition, image_size=image_size, render=True)
+    env = sim.Env(task, condition=condition, image_size=image_size, render=True, config=sim_config_from(sim_config))
     return env, sim.Expert(env, "oracle")
 
 
+def sim_config_from(overrides: dict | None) -> Any:
+    """`sim.SimConfig` with `overrides` applied; a bad key or value is a UserError naming it."""
+    import sim
+
+    return from_dict(sim.SimConfig, dict(overrides or {}), prefix="sim")
+
+
 def record_attempt(env: Any, expert: Any, task: str, seed: int) -> dict:
-    """Roll the expert out once from `seed`; the episode pairs the observation at t with the action applied at t."""
+    """Roll the expert out once from `seed`; the episode pairs the observation at t with the expert's action
+    at t: the one applied, or its `label` where the expert records another (sim.Expert's DART detours)."""
     obs, info = env.reset(seed=seed)
     expert.reset()
     instruction = str(obs["instruction"])
     frames: dict[str, list[np.ndarray]] = {k: [] for k in ARRAY_KEYS}
     for _ in range(env.max_steps):
-        action = np.asarray(expert.act(obs), dtype=np.float32)  # [A]
+        action = np.asarray(expert.act(obs), dtype=np.float32)  # [A], executed
+        label = np.asarray(getattr(expert, "label", action), dtype=np.float32)  # [A], recorded (DART, sim.Expert)
         # Copies: an env may hand out the same buffers every step.
         frames["images"].append(np.array(obs["images"], dtype=np.uint8))  # [V, C, H, W]
         frames["state"].append(np.array(obs["state"], dtype=np.float32))  # [S]
         frames["tactile"].append(np.array(obs["tactile"], dtype=np.float32))  # [P, 7, 4]
-        frames["actions"].append(action.copy())
+        frames["actions"].append(label.copy())
         obs, _, terminated, truncated, info = env.step(action)
         if terminated or truncated:
             break
@@ -421,13 +434,14 @@ def _append_line(path: Path, record: dict) -> None:
 def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers: int = 1, seed: int = 0,
             condition: str = "normal", image_size: int = 64, progress: bool = True,
             env_factory: Callable[[str, str, int], tuple[Any, Any]] = sim_env_factory,
-            max_attempts_factor: int = 3) -> dict:
+            max_attempts_factor: int = 3, sim_config: dict | None = None) -> dict:
     """Record `episodes` successful oracle demonstrations of each task into `out` and write meta.json.
 
     Resumable: episode files already in `out` count, failed attempts logged in attempts.jsonl are not
     retried. At most `max_attempts_factor * episodes` attempts are made per task; a task that stays
     short ends in a UserError after meta.json is written. `env_factory(task, condition, image_size)`
     returns `(env, expert)`; it must be importable by name (it is sent to spawned workers).
+    `sim_config` overrides `sim.SimConfig` fields for the default factory (e.g. {"pose_scale": 0.0}).
     Returns a summary: per task episodes / attempts / expert success rate, and the timing.
     """
     from tqdm import tqdm
@@ -448,6 +462,11 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
 
         if condition not in sim.CONDITIONS:
             raise UserError(f"unknown condition '{condition}'; the conditions are {', '.join(sim.CONDITIONS)}.")
+        if sim_config:
+            sim_config_from(sim_config)  # a bad key fails here, before any folder is made
+            env_factory = functools.partial(sim_env_factory, sim_config=dict(sim_config))
+    elif sim_config:
+        raise UserError("sim_config only applies to the simulator; pass it without a custom env_factory.")
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out '{out}' is a file; pass a folder.")
@@ -457,13 +476,15 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
         raise UserError(f"--episodes {episodes} is too many; at most {ATTEMPTS_PER_TASK // max_attempts_factor} a task.")
     # meta.json is written first with finished=false, so a resumed run cannot mix settings either.
     settings = {"env": "sim", "seed": seed, "condition": condition, "image_size": image_size, "expert": "oracle"}
+    if sim_config:  # only when given, so folders collected with the defaults keep their settings
+        settings["sim"] = dict(sorted(sim_config.items()))
     old = _read_meta_raw(out)
     if old is not None:
         have = old.get("settings", {})
-        for k in settings:
-            if have.get(k) != settings[k]:
+        for k in sorted(set(settings) | set(have)):
+            if have.get(k) != settings.get(k):
                 raise UserError(f"'{out}' already holds demonstrations collected with {k}={have.get(k)!r} (you asked "
-                                f"for {settings[k]!r}); pass another --out, or the same arguments to resume.")
+                                f"for {settings.get(k)!r}); pass another --out, or the same arguments to resume.")
     else:
         write_metadata(out, {"format_version": FORMAT_VERSION, "settings": settings, "finished": False, "episodes": []})
 

@@ -90,12 +90,24 @@ class ModelConfig:
     # --- backbone (stand-in for π0.5's SigLIP + PaliGemma) ---
     width: int = 128  # D, the width of every prefix token
     n_heads: int = 4
-    patch_size: int = 16  # 64/16 -> 4×4 = 16 tokens per view; each patch's pixels are linearly embedded
+    patch_size: int = 16  # 64/16 -> 4×4 = 16 tokens per view
+    vision_stem: Literal["conv", "patch"] = "conv"  # how a patch becomes a token: "patch" embeds its pixels
+    #   linearly (ViT); "conv" runs three stride-2 3×3 convolutions first (Xiao et al. 2021, "Early
+    #   convolutions help transformers see better"). Deviation: SigLIP uses linear patches, but it is
+    #   pretrained; trained from scratch on ~100 demonstrations the conv stem localizes objects better.
+    image_shift: int = 2  # training augmentation: each view is translated by up to ± this many pixels
+    #   (replicate padding, as in DrQ / Diffusion Policy's random crop); 0 turns it off
     vit_layers: int = 2  # per-view ViT blocks
     vl_layers: int = 2  # blocks over [z_vis; z_lan+pro] (Eq. 1)
     vocab_size: int = 1024  # hashed word buckets; 0 is padding
     max_text_tokens: int = 12
     state_bins: int = 256  # π0.5 discretizes the normalized state into 256 bins over [-1, 1]
+    state_encoding: Literal["linear", "bins", "bins+linear"] = "linear"  # how state token i is made:
+    #   "bins" = π0.5 (Eq. 1): the embedding of s_i's bin; "linear" = s_i·w_i + b_i, a learned direction
+    #   per state dim (π0 feeds the state continuously); "bins+linear" = their sum. Deviation: with ~100
+    #   demonstrations most of the 256 bins per dim are seen a handful of times and neighbouring bins share
+    #   nothing, so a joint that drifts one bin off the demonstrations meets an untrained embedding and the
+    #   policy jumps; the linear token interpolates between the joint values it saw.
     mlp_ratio: int = 4
     # --- tactile (Sec. III-A) ---
     tactile_history: int = 10  # K
@@ -122,6 +134,11 @@ class ModelConfig:
         bad = []
         if self.image_size % self.patch_size:
             bad.append(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
+        if self.vision_stem == "conv" and self.patch_size % 8:
+            bad.append(f"vision_stem 'conv' needs a patch_size that is a multiple of 8 (three stride-2 "
+                       f"convolutions), got {self.patch_size}")
+        if not 0 <= self.image_shift < self.image_size // 2:
+            bad.append(f"image_shift {self.image_shift} must lie in [0, image_size/2)")
         if self.width % self.n_heads or self.expert_width % self.n_heads:
             bad.append(f"width {self.width} and expert_width {self.expert_width} must be multiples of n_heads {self.n_heads}")
         if not 0.0 <= self.curriculum_switch <= 1.0:
@@ -348,13 +365,21 @@ class Tokenizer:
 
 
 class VisionEncoder(nn.Module):
-    """A tiny ViT shared by the views: linear patch embedding, view + position embeddings, blocks."""
+    """A tiny ViT shared by the views: patch tokens (linear or conv stem), view + position embeddings, blocks."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.p = cfg.patch_size
+        self.p, self.stem_kind = cfg.patch_size, cfg.vision_stem
         n_patches = (cfg.image_size // cfg.patch_size) ** 2
-        self.patch = nn.Linear(3 * cfg.patch_size ** 2, cfg.width)
+        if cfg.vision_stem == "patch":
+            self.patch = nn.Linear(3 * cfg.patch_size ** 2, cfg.width)
+        else:  # three stride-2 convolutions (/8), then one p/8 × p/8 convolution per patch -> a token
+            chans = (3, 16, 32, 64)
+            layers: list[nn.Module] = []
+            for cin, cout in zip(chans[:-1], chans[1:]):
+                layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.GELU()]
+            k = cfg.patch_size // 8
+            self.stem = nn.Sequential(*layers, nn.Conv2d(chans[-1], cfg.width, k, stride=k))
         self.pos = nn.Parameter(0.02 * torch.randn(1, n_patches, cfg.width))
         self.view = nn.Parameter(0.02 * torch.randn(cfg.n_cams, 1, cfg.width))
         self.blocks = nn.ModuleList(Block(cfg.width, cfg.n_heads, cfg.mlp_ratio) for _ in range(cfg.vit_layers))
@@ -364,12 +389,32 @@ class VisionEncoder(nn.Module):
         B, V, C, Hi, Wi = images.shape
         p = self.p
         x = images.float().div(127.5).sub(1.0)  # uint8 -> [-1, 1]
-        x = x.view(B * V, C, Hi // p, p, Wi // p, p).permute(0, 2, 4, 1, 3, 5)  # [B·V, Hi/p, Wi/p, C, p, p]
-        x = self.patch(x.reshape(B * V, -1, C * p * p)) + self.pos  # [B·V, P, D]
+        if self.stem_kind == "patch":
+            x = x.view(B * V, C, Hi // p, p, Wi // p, p).permute(0, 2, 4, 1, 3, 5)  # [B·V, Hi/p, Wi/p, C, p, p]
+            x = self.patch(x.reshape(B * V, -1, C * p * p))  # [B·V, P, D]
+        else:
+            x = self.stem(x.view(B * V, C, Hi, Wi)).flatten(2).transpose(1, 2)  # [B·V, P, D]
+        x = x + self.pos
         for blk in self.blocks:
             x = blk(x)
         x = self.norm(x).view(B, V, -1, x.shape[-1]) + self.view  # [B, V, P, D]
         return x.flatten(1, 2)  # [B, V·P, D]
+
+
+def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Translate every view of every sample by an integer offset in [-pad, pad]², repeating edge pixels.
+
+    images uint8 [B, V, C, H, W] -> uint8 [B, V, C, H, W] (pixel values are moved, never blended).
+    Training-only augmentation; clamped indices are replicate padding without the padded copy.
+    """
+    B, V, C, H, W = images.shape
+    dev = images.device
+    off = torch.randint(-pad, pad + 1, (2, B * V), device=dev, generator=generator)  # (dy, dx) per view
+    rows = (off[0][:, None] + torch.arange(H, device=dev)).clamp(0, H - 1)[:, :, None]  # [B·V, H, 1]
+    cols = (off[1][:, None] + torch.arange(W, device=dev)).clamp(0, W - 1)[:, None, :]  # [B·V, 1, W]
+    n = torch.arange(B * V, device=dev)[:, None, None]
+    out = images.reshape(B * V, C, H, W).permute(0, 2, 3, 1)[n, rows, cols]  # [B·V, H, W, C]
+    return out.permute(0, 3, 1, 2).reshape(B, V, C, H, W)
 
 
 class VLBackbone(nn.Module):
@@ -383,8 +428,12 @@ class VLBackbone(nn.Module):
         self.text_emb = nn.Embedding(cfg.vocab_size, cfg.width)
         self.text_pos = nn.Parameter(0.02 * torch.randn(1, cfg.max_text_tokens, cfg.width))
         # π0.5: the normalized state is discretized into 256 bins and enters as tokens after the text.
-        self.state_emb = nn.Embedding(cfg.state_bins, cfg.width)
-        self.state_pos = nn.Parameter(0.02 * torch.randn(1, cfg.state_dim, cfg.width))
+        enc = cfg.state_encoding
+        self.state_emb = nn.Embedding(cfg.state_bins, cfg.width) if "bins" in enc else None
+        if self.state_emb is not None:
+            nn.init.normal_(self.state_emb.weight, std=0.02)  # unseen bins start near neutral, not at N(0, 1)
+        self.state_pos = nn.Parameter(0.02 * torch.randn(1, cfg.state_dim, cfg.width))  # b_i, the token of dim i
+        self.state_lin = nn.Parameter(0.02 * torch.randn(1, cfg.state_dim, cfg.width)) if "linear" in enc else None
         self.blocks = nn.ModuleList(Block(cfg.width, cfg.n_heads, cfg.mlp_ratio) for _ in range(cfg.vl_layers))
         self.norm = nn.LayerNorm(cfg.width)
 
@@ -398,7 +447,11 @@ class VLBackbone(nn.Module):
         z_vis = self.vision(images)  # [B, V·P, D]
         ids, text_mask = self.tokenizer(instruction, images.device)  # [B, Lt], [B, Lt]
         z_lan = self.text_emb(ids) + self.text_pos  # [B, Lt, D]
-        z_pro = self.state_emb(self.discretize_state(state)) + self.state_pos  # [B, S, D]
+        z_pro = self.state_pos.expand(B, -1, -1)  # [B, S, D]
+        if self.state_emb is not None:
+            z_pro = z_pro + self.state_emb(self.discretize_state(state))  # π0.5's bins
+        if self.state_lin is not None:
+            z_pro = z_pro + state.clamp(-1.5, 1.5)[..., None] * self.state_lin  # continuous part
         z = torch.cat([z_vis, z_lan, z_pro], dim=1)  # [B, L, D]
         ones = torch.ones(B, z_vis.shape[1], dtype=torch.bool, device=z.device)
         mask = torch.cat([ones, text_mask, torch.ones(B, z_pro.shape[1], dtype=torch.bool, device=z.device)], 1)  # [B, L]
@@ -690,12 +743,14 @@ class ForeTacVLA(nn.Module):
         mask = batch["actions_mask"].to(actions.device)  # [B, H]
         B, H, A = actions.shape
         use_gt = c.uses_forecast and progress < c.curriculum_switch
-        prefix, prefix_mask, delta = self._prefix(batch, batch["tactile_future"] if use_gt else None)
         # π0 convention: t=1 noise, t=0 data; t = 0.999·Beta(1.5, 1) + 0.001, drawn by inverting the
         # Beta(1.5, 1) CDF t^1.5 so that a local generator drives it.
         u = torch.rand(B, device=actions.device, generator=generator)
         t = 0.999 * u.pow(1.0 / 1.5) + 0.001  # [B]
         noise = torch.randn(actions.shape, device=actions.device, generator=generator)  # ε [B, H, A]
+        if self.training and c.image_shift > 0:  # augmentation, drawn after the flow-matching noise
+            batch = {**batch, "images": random_shift(batch["images"], c.image_shift, generator)}
+        prefix, prefix_mask, delta = self._prefix(batch, batch["tactile_future"] if use_gt else None)
         x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions  # [B, H, A]
         v = self.expert(x_t, t, self.expert.prefix_kv(prefix), prefix_mask)  # [B, H, A]
         err = (v - (noise - actions)).pow(2).mean(-1)  # [B, H]

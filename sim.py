@@ -28,8 +28,9 @@ Design choices
   contact points) and moves in steps of half a taxel (one sub-ray) as an object slides. Optional
   Gaussian noise (`tactile_noise`, default off).
   Pads are normal-pressure only, like the TSF-85: shear (an object's weight, a twist) is not measured.
-- **Cameras.** External (fixed, global view) and wrist (on the gripper, looking along the fingers); RGB,
-  default 64 x 64, tiny renderer without shadows or segmentation (the cheap path).
+- **Cameras.** External (fixed, front right, 0.55 m from the work area: ~1 cm per pixel at 64 x 64, every
+  task's objects in view) and wrist (on the gripper, looking along the fingers); RGB, default 64 x 64,
+  tiny renderer without shadows or segmentation (the cheap path).
 - **Timing.** Physics 240 Hz, 4 substeps per control step: control, tactile and images at 60 Hz (paper).
 - **Actions.** float[7] = 6 absolute joint-position targets (rad) + gripper command in [0 open, 1 closed];
   out-of-limit values are clipped and counted in `info["clipped"]`. A wrong shape or NaN/inf raises
@@ -62,18 +63,21 @@ Design choices
     damaged (failure). Success: 80 % of the marks wiped.
 - **Scripted controllers** (`Expert`): Cartesian smoothstep moves of the grasp point, turned into joint
   targets by damped-least-squares IK on the DH chain. `oracle` reads the hidden variable and adds
-  0.5-0.8 s free-space detours of 1-2.5 cm that it returns from; `nominal` assumes the nominal value (hole
-  where drawn, 79 g chip, 3/4 turn, 1000 N/m board); `tactile` gets it from the pads: slides the peg toward
-  the weaker pad while the chamfer pushes, raises the grip 1.5x each time a 12 mm lift test shows slip,
-  turns the cap a quarter at a time and tests whether a pull slides the pads, and measures the board's
-  force-vs-depth slope on contact, then holds the press force with integral control on the imbalance.
+  0.5-0.8 s free-space detours of 1-2.5 cm that it returns from (executed, but recorded as the
+  unperturbed path, as in DART, so demonstrations show recoveries and never the detour itself);
+  `nominal` assumes the nominal value (hole where drawn, 79 g chip, 3/4 turn, 1000 N/m board);
+  `tactile` gets it from the pads: slides the peg toward the weaker pad while the chamfer pushes, raises
+  the grip 1.5x each time a 12 mm lift test shows slip, turns the cap a quarter at a time and tests
+  whether a pull slides the pads, and measures the board's force-vs-depth slope on contact, then holds
+  the press force with integral control on the imbalance.
 - **Friction.** Grasped parts and pads use PyBullet's friction anchors, which stop most of the creep that
   otherwise lets held objects slide out slowly; Bullet combines friction coefficients by multiplying.
 - **Fixed object values** (class constants of the tasks): peg 20 x 20 x 60 mm, 50 g, friction 0.3 (a
   smooth machined part), hole block friction 0.3; chip 30 x 20 x 16 mm; tray 90 x 70 mm inside, 15 mm
   walls; bottle 30 mm radius with a 14 mm neck, cap 18 mm radius x 20 mm, 20 g, friction 1.0 (ribbed);
   eraser: 40 x 20 x 35 mm handle + 50 x 90 x 20 mm felt, 60 g, felt-board friction 0.24 (0.8 x 0.3);
-  board 320 x 200 mm, 0.5 kg; table friction 0.6. Object poses vary by +-2-4 cm per episode.
+  board 320 x 200 mm, 0.5 kg; table friction 0.6. Object poses vary by +-2-4 cm per episode, scaled by
+  `SimConfig.pose_scale` (0: fixed poses, only the hidden variable changes).
 - **Conditions** (paper Sec. IV-D): `low_light` scales the images by 0.3 and adds Gaussian noise (sigma 6
   grey levels, the gain noise of a dark scene); `clutter` adds 3-6 static task-irrelevant objects outside
   the task's working area. Neither changes the hidden variables or the success check.
@@ -153,8 +157,14 @@ class SimConfig:
     tactile_noise: float = 0.0  # std of additive Gaussian noise on each reading (normalized units)
     # cameras
     camera_fov: float = 60.0  # deg, vertical field of view of both cameras (D455-like narrow crop)
+    external_eye: tuple[float, float, float] = (0.80, -0.25, 0.40)  # m, external camera position: 0.55 m
+    #   from the work area, so at 64 px one pixel is ~1 cm there and every task's objects stay in view
+    external_target: tuple[float, float, float] = (0.49, 0.02, 0.04)  # m, the point it looks at
     low_light_gain: float = 0.3  # image scale in the low_light condition
     low_light_noise: float = 6.0  # grey levels, Gaussian noise in the low_light condition
+    # object and start poses
+    pose_scale: float = 1.0  # scales every per-episode pose offset (+-2-4 cm at 1): 0 puts each task's
+    #   objects and start pose at their nominal places, so only the hidden variable changes between episodes
     # peg
     peg_offset_range: tuple[float, float] = (0.0015, 0.004)  # m, |hidden hole offset|: > clearance, < chamfer
     peg_clearance: float = 0.0005  # m per side; tight fit, so a visible-pose insertion jams
@@ -188,6 +198,8 @@ class SimConfig:
             lo, hi = getattr(self, name)
             if not 0 < lo <= hi:
                 raise ValueError(f"{name}={getattr(self, name)} must satisfy 0 < low <= high")
+        if self.pose_scale < 0:
+            raise ValueError(f"pose_scale={self.pose_scale} must be >= 0")
         if self.tactile_noise < 0:
             raise ValueError(f"tactile_noise={self.tactile_noise} must be >= 0")
         unknown = sorted(set(self.max_steps) - set(TASKS))
@@ -515,6 +527,12 @@ def _pos(cid: int, body: int, link: int = -1) -> np.ndarray:
     return np.array(pb.getLinkState(body, link, physicsClientId=cid)[4])
 
 
+def _jitter(rng: np.random.Generator, cfg: "SimConfig", half: float) -> float:
+    """A pose offset in [-half, half]·cfg.pose_scale (one draw whatever the scale, so a seed's hidden
+    variables do not depend on it)."""
+    return float(rng.uniform(-1.0, 1.0)) * half * cfg.pose_scale
+
+
 def _loguniform(rng: np.random.Generator, lo: float, hi: float) -> float:
     """Log-uniform sample: the hidden variables span a ratio, so every octave is equally likely."""
     return float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
@@ -569,7 +587,7 @@ class PegTask(Task):
 
     def build(self, rng):
         cfg, cid = self.cfg, self.cid
-        xh, yh = 0.52 + rng.uniform(-0.03, 0.03), 0.04 + rng.uniform(-0.03, 0.03)
+        xh, yh = 0.52 + _jitter(rng, cfg, 0.03), 0.04 + _jitter(rng, cfg, 0.03)
         delta = float(rng.choice([-1.0, 1.0]) * rng.uniform(*cfg.peg_offset_range))
         self.hidden = {"hole_offset_y": delta}
         self.visible = {"hole_xy": np.array([xh, yh]), "z_top": self.Z_TOP}
@@ -593,7 +611,7 @@ class PegTask(Task):
         self.peg = _body(cid, "box", self.PEG_HALF, (0, 0, 0.5), (0.8, 0.2, 0.2, 1), mass=0.05, friction=0.3)
         self.held = (self.peg, 0.015)
         self.true_xy = np.array([xh, yh + delta])
-        self.start_tcp = np.array([0.44 + rng.uniform(-0.02, 0.02), -0.10 + rng.uniform(-0.02, 0.02), 0.20])
+        self.start_tcp = np.array([0.44 + _jitter(rng, cfg, 0.02), -0.10 + _jitter(rng, cfg, 0.02), 0.20])
         self.start_yaw, self.start_grip = 0.0, self.GRIP
 
     def success(self):
@@ -621,8 +639,8 @@ class ChipTask(Task):
         # friction creeps (measured here: at 1.3x the chip slides 5-20 mm out during a 6 cm lift, at 1.6x ~3 mm)
         hold = cfg.chip_creep_factor * m * 9.81 / (2 * cfg.chip_friction)
         self.hidden = {"mass": m, "hold_force": hold, "break_force": hold * float(rng.uniform(*cfg.chip_break_ratio))}
-        chip_xy = np.array([0.48 + rng.uniform(-0.03, 0.03), -0.08 + rng.uniform(-0.03, 0.03)])
-        tray_xy = np.array([0.50 + rng.uniform(-0.03, 0.03), 0.12 + rng.uniform(-0.02, 0.02)])
+        chip_xy = np.array([0.48 + _jitter(rng, cfg, 0.03), -0.08 + _jitter(rng, cfg, 0.03)])
+        tray_xy = np.array([0.50 + _jitter(rng, cfg, 0.03), 0.12 + _jitter(rng, cfg, 0.02)])
         self.visible = {"chip_xy": chip_xy, "tray_xy": tray_xy, "chip_half": self.CHIP_HALF}
         self.chip = _body(cid, "box", self.CHIP_HALF, (*chip_xy, self.CHIP_HALF[2]), (0.15, 0.5, 0.25, 1), mass=m,
                           friction=cfg.chip_friction)
@@ -635,7 +653,7 @@ class ChipTask(Task):
                  ((ix + t, t / 2, hgt / 2), (0, -iy - t / 2, hgt / 2), (0, 0, 0, 1))]
         col, vis = _shape_array(cid, boxes, (0.3, 0.3, 0.75, 1))
         self.tray = pb.createMultiBody(0, col, vis, basePosition=(*tray_xy, 0), physicsClientId=cid)
-        self.start_tcp = np.array([0.45 + rng.uniform(-0.02, 0.02), 0.0 + rng.uniform(-0.02, 0.02), 0.20])
+        self.start_tcp = np.array([0.45 + _jitter(rng, cfg, 0.02), 0.0 + _jitter(rng, cfg, 0.02), 0.20])
         self.start_yaw, self.start_grip = 0.0, 0.0
         self.broken, self._f = False, np.zeros(2)
 
@@ -675,7 +693,7 @@ class CapTask(Task):
     def build(self, rng):
         cfg, cid = self.cfg, self.cid
         self.hidden = {"turns": float(rng.uniform(*cfg.cap_turns_range))}
-        xy = np.array([0.50 + rng.uniform(-0.03, 0.03), 0.0 + rng.uniform(-0.04, 0.04)])
+        xy = np.array([0.50 + _jitter(rng, cfg, 0.03), 0.0 + _jitter(rng, cfg, 0.04)])
         self.visible = {"bottle_xy": xy, "cap_z": self.CAP_Z, "cap_r": self.CAP_R, "pitch": cfg.cap_pitch}
         body_col = pb.createCollisionShapeArray([pb.GEOM_CYLINDER] * 2, radii=[0.03, 0.014], lengths=[0.08, 0.02],
                                                 collisionFramePositions=[[0, 0, 0.04], [0, 0, 0.09]],
@@ -696,7 +714,7 @@ class CapTask(Task):
             linkJointAxis=[[0, 0, 1], [0, 0, 1]], physicsClientId=cid)
         pb.changeDynamics(self.bottle, 1, lateralFriction=1.0, frictionAnchor=1, physicsClientId=cid)
         self.released = False
-        self.start_tcp = np.array([xy[0] - 0.05 + rng.uniform(-0.02, 0.02), xy[1] + rng.uniform(-0.02, 0.02), 0.22])
+        self.start_tcp = np.array([xy[0] - 0.05 + _jitter(rng, cfg, 0.02), xy[1] + _jitter(rng, cfg, 0.02), 0.22])
         self.start_yaw, self.start_grip = math.pi, 0.0  # yaw pi puts wrist_3 near +1.5 pi: room to turn 1.5 turns
 
     def control(self):
@@ -738,7 +756,7 @@ class WipeTask(Task):
         cfg, cid = self.cfg, self.cid
         k = _loguniform(rng, *cfg.wipe_stiffness_range)
         self.hidden = {"stiffness": k}
-        xc, yb = 0.50 + rng.uniform(-0.03, 0.03), 0.12 + rng.uniform(-0.02, 0.02)
+        xc, yb = 0.50 + _jitter(rng, cfg, 0.03), 0.12 + _jitter(rng, cfg, 0.02)
         self.visible = {"board_x": xc, "board_y": yb, "strip_z": self.STRIP_Z,
                         "mark_x": xc + (np.arange(self.N_MARKS) - (self.N_MARKS - 1) / 2) * self.MARK_PITCH}
         frame_vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=(0.17, 0.01, 0.11), rgbaColor=(0.3, 0.3, 0.3, 1),
@@ -768,7 +786,7 @@ class WipeTask(Task):
         self.held = (self.eraser, 0.0)
         self.wiped = np.zeros(n, dtype=bool)
         self._f = 0.0
-        self.start_tcp = np.array([xc - 0.12 + rng.uniform(-0.01, 0.01), yb - 0.11 + rng.uniform(-0.01, 0.01), 0.16])
+        self.start_tcp = np.array([xc - 0.12 + _jitter(rng, cfg, 0.01), yb - 0.11 + _jitter(rng, cfg, 0.01), 0.16])
         self.start_yaw, self.start_grip = 0.0, 0.95  # 8 mm per finger past the 20 mm handle: ~8 N per pad
 
     def control(self):
@@ -849,7 +867,8 @@ class Env:
         with open(self._urdf, "w") as f:
             f.write(robot_urdf(cfg))
         self.proj = pb.computeProjectionMatrixFOV(cfg.camera_fov, 1.0, 0.02, 3.0, physicsClientId=self.cid)
-        self.ext_view = pb.computeViewMatrix((1.05, -0.45, 0.6), (0.48, 0.02, 0.05), (0, 0, 1), physicsClientId=self.cid)
+        self.ext_view = pb.computeViewMatrix(tuple(cfg.external_eye), tuple(cfg.external_target), (0, 0, 1),
+                                             physicsClientId=self.cid)
         self.task: Task | None = None
         self.episode = 0  # counts resets, so controllers notice a new episode
 
@@ -1061,7 +1080,8 @@ class Expert:
         self._episode = None
 
     def act(self, obs: dict) -> np.ndarray:
-        """Next action float[7] for observation `obs`."""
+        """Next action float[7] for observation `obs`, to execute. `self.label` is then the action a
+        demonstration should record for this step: the same, except during an oracle detour (see `_action`)."""
         if self._episode != self.env.episode:
             self._start(obs)
         self.obs = obs
@@ -1083,8 +1103,14 @@ class Expert:
         self._script = getattr(self, f"_script_{env.task_name}")()
 
     def _action(self) -> np.ndarray:
-        self.q = ur_ik(self.tcp + self.offset, down_rotation(self.yaw), self.q)
-        return np.append(self.q, self.grip)
+        R = down_rotation(self.yaw)
+        self.q = ur_ik(self.tcp + self.offset, R, self.q)
+        a = np.append(self.q, self.grip)
+        # DART-style label (Laskey et al. 2017): during a detour the arm executes the perturbed target,
+        # while a demonstration records the unperturbed one, the action that leads back to the path.
+        # Recording the detour itself would teach a policy to wander off for no visible reason.
+        self.label = a if not self.offset.any() else np.append(ur_ik(self.tcp, R, self.q), self.grip)
+        return a
 
     def _move(self, target, speed: float, yaw: float | None = None, grip: float | None = None,
               perturb: bool = False) -> Iterator[np.ndarray]:

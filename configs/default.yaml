@@ -8,8 +8,11 @@ model:
   width: 128
   n_heads: 4
   patch_size: 16
+  vision_stem: conv
+  image_shift: 2
   vit_layers: 2
   vl_layers: 2
+  state_encoding: linear
   tactile_history: 10
   tactile_tokens: 4
   forecast_offsets: [5, 10, 15, 20]

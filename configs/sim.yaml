@@ -20,8 +20,12 @@ tactile_proximity: 0.001  # m; surfaces this close to the pad count as touching 
 tactile_noise: 0.0  # std of additive Gaussian noise on each reading (normalized units)
 # cameras
 camera_fov: 60.0  # deg, vertical field of view of both cameras (D455-like narrow crop)
+external_eye: [0.80, -0.25, 0.40]  # m, external camera position, 0.55 m from the work area
+external_target: [0.49, 0.02, 0.04]  # m, the point it looks at
 low_light_gain: 0.3  # image scale in the low_light condition
 low_light_noise: 6.0  # grey levels, Gaussian noise in the low_light condition
+# object and start poses
+pose_scale: 1.0  # scales every per-episode pose offset (+-2-4 cm at 1); 0 fixes them
 # peg
 peg_offset_range: [0.0015, 0.004]  # m, |hidden hole offset|: > clearance, < chamfer
 peg_clearance: 0.0005  # m per side; tight fit, so a visible-pose insertion jams

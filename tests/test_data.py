@@ -475,3 +475,35 @@ def test_collect_with_the_real_simulator_is_worker_independent(tmp_path):
     b = ds.get_batch(np.arange(0, len(ds), 50))
     assert b["images"].shape[1:] == (2, 3, 16, 16) and torch.isfinite(b["actions"]).all()
     assert (b["tactile"] >= 0).all() and (b["tactile"] <= 1).all()  # sensor units, not normalized
+
+
+def test_collect_sim_settings_reach_the_workers_and_guard_resume(tmp_path):
+    """--sim-set pose_scale=0 reaches the spawned workers, is recorded, and a resume must repeat it."""
+    pytest.importorskip("sim")
+    out = tmp_path / "p0"
+    data.collect(["peg"], 1, out, workers=2, image_size=16, progress=False, sim_config={"pose_scale": 0.0})
+    meta = data.read_metadata(out)
+    assert meta["sim_config"]["pose_scale"] == 0.0 and meta["settings"]["sim"] == {"pose_scale": 0.0}
+    with pytest.raises(UserError, match="sim="):
+        data.collect(["peg"], 1, out, workers=1, image_size=16, progress=False)
+    with pytest.raises(UserError, match="unknown config key 'sim.pose_sclae'"):
+        data.collect(["peg"], 1, tmp_path / "bad", image_size=16, progress=False, sim_config={"pose_sclae": 0.0})
+    assert not (tmp_path / "bad").exists()
+    with pytest.raises(UserError, match="pose_scale"):
+        data.collect(["peg"], 1, tmp_path / "neg", image_size=16, progress=False, sim_config={"pose_scale": -1.0})
+
+
+def test_record_attempt_records_the_expert_label_and_executes_the_action():
+    """An expert with a `label` (sim.Expert's DART detours) has the label recorded, its action executed."""
+    class LabellingExpert(FakeExpert):
+        def act(self, obs):
+            a = super().act(obs)
+            self.label = a + 1.0
+            return a
+
+    env = FakeEnv("peg")
+    ep = data.record_attempt(env, LabellingExpert(env), "peg", seed=3)
+    env2 = FakeEnv("peg")
+    ep2 = data.record_attempt(env2, FakeExpert(env2), "peg", seed=3)
+    assert np.allclose(ep["actions"], ep2["actions"] + 1.0)  # recorded: the labels
+    assert np.array_equal(ep["state"], ep2["state"])  # executed: the same actions, so the same states

@@ -404,3 +404,71 @@ def test_bad_observation_shapes_raise():
         model.sample_actions(dict(batch, tactile=batch["tactile"][:, :3]))
     with pytest.raises(ValueError, match="images"):
         model.sample_actions(dict(batch, images=batch["images"].float()))
+
+
+# ---------------------------------------------------------------------------------------------
+def test_random_shift_translates_each_view_within_the_pad():
+    """Every view is its input moved by one integer (dy, dx) in [-pad, pad]², edges repeated; values untouched."""
+    B, V, C, H, W, pad = 4, 2, 3, 12, 12, 2
+    img = torch.randint(0, 256, (B, V, C, H, W), dtype=torch.uint8, generator=torch.Generator().manual_seed(1))
+    out = foretac.random_shift(img, pad, torch.Generator().manual_seed(2))
+    assert out.dtype == torch.uint8 and out.shape == img.shape
+    offsets = set()
+    for b in range(B):
+        for v in range(V):
+            found = [(dy, dx) for dy in range(-pad, pad + 1) for dx in range(-pad, pad + 1)
+                     if torch.equal(out[b, v], img[b, v][:, (torch.arange(H) + dy).clamp(0, H - 1)][:, :, (torch.arange(W) + dx).clamp(0, W - 1)])]
+            assert len(found) == 1, (b, v)
+            offsets.add(found[0])
+    assert len(offsets) > 1  # the views get different offsets
+    assert torch.equal(foretac.random_shift(img, 0), img)
+
+
+def test_image_shift_only_in_training():
+    """The augmentation changes the training loss but never the evaluation path."""
+    model = make_model("vla", "model.image_shift=3")
+    batch = make_batch(model.cfg)
+    model.train()
+    with_shift = loss_with(model, batch, 0.5, seed=3)[1]["action_loss"]
+    model.cfg.image_shift = 0
+    without = loss_with(model, batch, 0.5, seed=3)[1]["action_loss"]
+    assert with_shift != pytest.approx(without, rel=1e-6)
+    model.eval()
+    assert loss_with(model, batch, 0.5, seed=3)[1]["action_loss"] == pytest.approx(without, rel=1e-6)
+    model.cfg.image_shift = 3
+    assert loss_with(model, batch, 0.5, seed=3)[1]["action_loss"] == pytest.approx(without, rel=1e-6)
+
+
+@pytest.mark.parametrize("stem", ["conv", "patch"])
+def test_vision_stem_tokens_see_their_own_patch(stem):
+    """One token per patch and view; changing one corner patch moves that corner's token most."""
+    cfg = make_cfg("vla", f"model.vision_stem={stem}").model
+    torch.manual_seed(0)
+    enc = foretac.VisionEncoder(cfg).eval()
+    enc.blocks = torch.nn.ModuleList()  # the stem and embeddings only, before attention mixes tokens
+    img = torch.randint(0, 256, (1, cfg.n_cams, 3, cfg.image_size, cfg.image_size), dtype=torch.uint8)
+    n = (cfg.image_size // cfg.patch_size) ** 2
+    z = enc(img)
+    assert z.shape == (1, cfg.n_cams * n, cfg.width)
+    img2 = img.clone()
+    img2[0, 0, :, :cfg.patch_size, :cfg.patch_size] = 255 - img2[0, 0, :, :cfg.patch_size, :cfg.patch_size]
+    d = (enc(img2) - z).norm(dim=-1)[0]  # [V·P]
+    assert d.argmax() == 0 and d[n:].max() == 0  # the other view is untouched
+
+
+@pytest.mark.parametrize("encoding", ["linear", "bins", "bins+linear"])
+def test_state_within_one_bin_reaches_the_prefix_only_with_a_linear_state_encoding(encoding):
+    """Two states in the same 256-bin cell differ in z_VL only through the continuous part."""
+    cfg = make_cfg("vla", f"model.state_encoding={encoding}").model
+    torch.manual_seed(0)
+    bb = foretac.VLBackbone(cfg).eval()
+    assert (bb.state_emb is not None) == ("bins" in encoding)
+    images = torch.zeros(1, cfg.n_cams, 3, cfg.image_size, cfg.image_size, dtype=torch.uint8)
+    s = torch.full((1, cfg.state_dim), 0.09)
+    s2 = s + 0.002  # bin width is 2/256 ≈ 0.0078
+    assert torch.equal(bb.discretize_state(s), bb.discretize_state(s2))
+    z, _ = bb(images, ["lift the chip"], s)
+    z2, _ = bb(images, ["lift the chip"], s2)
+    assert torch.allclose(z, z2) == (encoding == "bins")
+    z3, _ = bb(images, ["lift the chip"], s + 0.5)  # another bin: every encoding sees it
+    assert not torch.allclose(z, z3)

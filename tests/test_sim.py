@@ -320,3 +320,50 @@ def test_run_experts_table_shape():
     assert cell["trials"] == 1 and cell["successes"] == 1 and cell["success_rate"] == 1.0
     with pytest.raises(ValueError, match="valid tasks"):
         sim.run_experts(tasks=("nope",), trials=1, progress=False)
+
+
+@pytest.mark.parametrize("task", sim.TASKS)
+def test_pose_scale_zero_fixes_poses_but_not_hidden_variables(task):
+    """pose_scale=0 puts objects and the start at their nominal places; a seed's hidden variable stays."""
+    fixed = sim.Env(task, render=False, config=sim.SimConfig(pose_scale=0.0))
+    full = sim.Env(task, render=False)
+    try:
+        starts, hidden = [], []
+        for seed in (3, 4):
+            fixed.reset(seed=seed)
+            full.reset(seed=seed)
+            assert fixed.task.hidden == full.task.hidden
+            starts.append(np.array(fixed.task.start_tcp))
+            hidden.append(fixed.task.hidden)
+            assert not np.allclose(full.task.start_tcp, fixed.task.start_tcp)
+        assert np.allclose(starts[0], starts[1]) and hidden[0] != hidden[1]
+    finally:
+        fixed.close()
+        full.close()
+
+
+def test_oracle_detours_are_executed_but_labelled_with_the_path():
+    """DART labels: during a detour the executed target is off the path by the detour, the label is on it."""
+    env = sim.Env("peg", render=False)
+    ex = sim.Expert(env, "oracle")
+    tcp = lambda q: (ur := sim.ur_fk(q)[-1])[:3, 3] + ur[:3, 2] * sim.TCP_OFFSET  # noqa: E731
+    try:
+        for seed in range(6):  # a detour happens in about half of the free-space moves
+            obs, _ = env.reset(seed=seed)
+            ex.reset()
+            differ = 0
+            for _ in range(env.max_steps):
+                a = ex.act(obs)
+                if not np.array_equal(a, ex.label):
+                    differ += 1
+                    assert np.linalg.norm(tcp(ex.label[:6]) - ex.tcp) < 1e-4  # label on the path
+                    assert np.linalg.norm(tcp(a[:6]) - (ex.tcp + ex.offset)) < 1e-4  # executed detour
+                    assert np.linalg.norm(ex.offset) > 0 and a[6] == ex.label[6]
+                obs, _, term, trunc, _ = env.step(a)
+                if term or trunc:
+                    break
+            if differ:
+                return
+        pytest.fail("no oracle detour in six peg episodes")
+    finally:
+        env.close()
