@@ -130,6 +130,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
         raise UserError("pass either --tasks or --task, not both.")
     spec = args.task or args.tasks or "all"
     tasks = list(data.SEED_TASKS) if spec == "all" else [t.strip() for t in spec.split(",") if t.strip()]
+    if args.env == "real" and args.sim_set:
+        raise UserError("--sim-set only applies to the simulator; drop it with --env real.")
     if args.env == "real":
         try:
             import robot
@@ -144,6 +146,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
         return 0
     sim_config = {}
     for item in args.sim_set:
+        if "=" not in item:
+            raise UserError(f"--sim-set '{item}' must be KEY=VALUE, e.g. pose_scale=0.")
         key, value = parse_override(item)
         if len(key) != 1:
             raise UserError(f"--sim-set '{item}' must name one sim.SimConfig field, e.g. pose_scale=0.")

@@ -46,7 +46,8 @@ import numpy as np
 
 from common import UserError, atomic_path, atomic_write_text, from_dict, to_dict
 
-FORMAT_VERSION = 1  # of the episode files and meta.json
+FORMAT_VERSION = 2  # of the episode files and meta.json
+SIM_MIN_VERSION = 2  # simulator data older than this predates the DART labels and the 0.55 m external camera
 FPS = 60  # control rate of the sim and of the paper's demonstrations
 META_NAME = "meta.json"
 ATTEMPTS_NAME = "attempts.jsonl"  # one line per finished collect attempt, appended as it goes
@@ -180,6 +181,7 @@ def read_metadata(folder: str | os.PathLike, require_finished: bool = True) -> d
     if meta.get("format_version", 0) > FORMAT_VERSION:
         raise UserError(f"'{path}' has format version {meta['format_version']}, newer than this code's "
                         f"{FORMAT_VERSION}; update the code.")
+    _refuse_old_sim_data(meta, path)
     if require_finished and not meta.get("finished", False):
         raise UserError(f"collection into '{folder}' did not finish; rerun the same collect command to finish it.")
     if not meta["episodes"]:
@@ -190,6 +192,16 @@ def read_metadata(folder: str | os.PathLike, require_finished: bool = True) -> d
                             f"rerun the collect command to regenerate it.")
     meta["folder"] = str(folder)
     return meta
+
+
+def _refuse_old_sim_data(meta: dict, path: Path) -> None:
+    """Simulator demonstrations from before format 2 recorded the oracle's detours as actions and saw the
+    old external camera; mixing them with, or evaluating them against, today's cell would be silently wrong."""
+    env = meta.get("env", (meta.get("settings") or {}).get("env", "sim"))
+    version = meta.get("format_version", 0)
+    if env == "sim" and version < SIM_MIN_VERSION:
+        raise UserError(f"'{path}' holds simulator demonstrations of format version {version}, collected before "
+                        f"the recorded actions and the external camera changed; collect them again into a new folder.")
 
 
 def check_metadata(meta: dict, **expected: Any) -> None:
@@ -476,10 +488,14 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
         raise UserError(f"--episodes {episodes} is too many; at most {ATTEMPTS_PER_TASK // max_attempts_factor} a task.")
     # meta.json is written first with finished=false, so a resumed run cannot mix settings either.
     settings = {"env": "sim", "seed": seed, "condition": condition, "image_size": image_size, "expert": "oracle"}
-    if sim_config:  # only when given, so folders collected with the defaults keep their settings
-        settings["sim"] = dict(sorted(sim_config.items()))
+    if sim_config:  # only fields that differ from the defaults, as JSON would read them back
+        sc, default = to_dict(sim_config_from(sim_config)), to_dict(sim_config_from(None))
+        changed = {k: v for k, v in sorted(sc.items()) if v != default[k]}
+        if changed:
+            settings["sim"] = json.loads(json.dumps(changed))
     old = _read_meta_raw(out)
     if old is not None:
+        _refuse_old_sim_data(old, out / META_NAME)
         have = old.get("settings", {})
         for k in sorted(set(settings) | set(have)):
             if have.get(k) != settings.get(k):

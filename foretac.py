@@ -5,7 +5,7 @@ The blocks come first, the whole model (`ForeTacVLA`) last, in the order of Fig.
 
     images (ext, wrist) ─> VisionEncoder ─┐
     instruction ─> Tokenizer ─> embed     ├─> VLBackbone ─> z_VL           (Eq. 1)
-    state ─> 256-bin tokens ─> embed ─────┘
+    state ─> one token per dim ───────────┘
     tactile [K=10, 2, 7, 4] ─> TactileEncoder ─> z_Tac
     z_VL, z_Tac ─> BidirectionalFusion ─> z_VL,r  z_Tac,r                  (Eqs. 3-4)
     [z_Tac,r; z_VL,r] ─> TactileForecaster ─> ΔT̂ at +5/+10/+15/+20,
@@ -17,8 +17,11 @@ The blocks come first, the whole model (`ForeTacVLA`) last, in the order of Fig.
 Design choices and deviations from the paper (each repeated where it is implemented):
 - The backbone is a *tiny* ViT + hashed word tokenizer trained from scratch, a stand-in for π0.5's
   SigLIP + PaliGemma (~3 B parameters), so that the model trains on a laptop CPU and nothing is
-  downloaded. The token layout follows π0.5: image tokens, then language tokens, then the robot
-  state discretized into 256 bins over [-1, 1] as tokens after the instruction.
+  downloaded. The token layout follows π0.5: image tokens, then language tokens, then one token per
+  robot state dimension after the instruction. π0.5 makes that token from 256 bins over [-1, 1]; our
+  default makes it linearly from the continuous value (`state_encoding`, see ModelConfig).
+- Image tokens come from a conv stem (three stride-2 convolutions) instead of a linear patch
+  embedding, and training shifts the images by up to ±2 pixels (`vision_stem`, `image_shift`).
 - The action expert cross-attends to the prefix (π0's expert attends to the prefix through a shared
   attention over the concatenated sequence; with a separate small expert, cross-attention is the
   equivalent that lets the prefix's keys/values be computed once per `sample_actions` call).
@@ -134,6 +137,10 @@ class ModelConfig:
         bad = []
         if self.image_size % self.patch_size:
             bad.append(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
+        if self.vision_stem not in ("conv", "patch"):
+            bad.append(f"vision_stem {self.vision_stem!r} must be 'conv' or 'patch'")
+        if self.state_encoding not in ("linear", "bins", "bins+linear"):
+            bad.append(f"state_encoding {self.state_encoding!r} must be 'linear', 'bins' or 'bins+linear'")
         if self.vision_stem == "conv" and self.patch_size % 8:
             bad.append(f"vision_stem 'conv' needs a patch_size that is a multiple of 8 (three stride-2 "
                        f"convolutions), got {self.patch_size}")
@@ -427,7 +434,7 @@ class VLBackbone(nn.Module):
         self.vision = VisionEncoder(cfg)
         self.text_emb = nn.Embedding(cfg.vocab_size, cfg.width)
         self.text_pos = nn.Parameter(0.02 * torch.randn(1, cfg.max_text_tokens, cfg.width))
-        # π0.5: the normalized state is discretized into 256 bins and enters as tokens after the text.
+        # One token per state dim after the text: π0.5's 256 bins and/or a linear map (`state_encoding`).
         enc = cfg.state_encoding
         self.state_emb = nn.Embedding(cfg.state_bins, cfg.width) if "bins" in enc else None
         if self.state_emb is not None:

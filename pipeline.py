@@ -593,9 +593,13 @@ def format_table(results: Sequence[dict]) -> str:
 DEMO = {  # the shortest honest setting that shows the whole pipeline; see README "What the demo shows"
     "tasks": ("peg", "chip", "cap", "wipe"),
     "episodes": 20,  # oracle demonstrations per task
-    "steps": 2000,  # optimizer steps at batch 32 with the default model
-    "trials": 5,  # evaluation rollouts per task
+    "steps": 3000,  # optimizer steps at batch 32 with the default model
+    "trials": 10,  # evaluation rollouts per task
     "variant": "foretac",
+    # Objects and start poses at their nominal places; the hidden variables still change every episode.
+    # With the +-2-4 cm pose offsets of the full task, 20 demonstrations and a few CPU minutes do not
+    # teach a policy to find the objects from 64-pixel images (README, "What made the policy learn").
+    "sim": {"pose_scale": 0.0},
 }
 
 
@@ -605,7 +609,8 @@ def demo(out_dir: str | Path, device: str = "auto", settings: dict | None = None
     out = Path(out_dir)
     t0 = time.perf_counter()
     print(f"[1/3] collecting {s['episodes']} oracle demonstrations per task for {', '.join(s['tasks'])} -> {out / 'data'}")
-    data.collect(s["tasks"], s["episodes"], out / "data", workers=2, seed=0, progress=progress)
+    data.collect(s["tasks"], s["episodes"], out / "data", workers=2, seed=0, progress=progress,
+                 sim_config=s.get("sim") or None)
     run = out / s["variant"]
     cfg = foretac.load_config(Path(__file__).with_name("configs") / "default.yaml",
                               [f"model.variant={s['variant']}", f"train.steps={s['steps']}", f"device={device}",

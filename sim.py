@@ -198,8 +198,8 @@ class SimConfig:
             lo, hi = getattr(self, name)
             if not 0 < lo <= hi:
                 raise ValueError(f"{name}={getattr(self, name)} must satisfy 0 < low <= high")
-        if self.pose_scale < 0:
-            raise ValueError(f"pose_scale={self.pose_scale} must be >= 0")
+        if not (math.isfinite(self.pose_scale) and self.pose_scale >= 0):
+            raise ValueError(f"pose_scale={self.pose_scale} must be a finite number >= 0")
         if self.tactile_noise < 0:
             raise ValueError(f"tactile_noise={self.tactile_noise} must be >= 0")
         unknown = sorted(set(self.max_steps) - set(TASKS))

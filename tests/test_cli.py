@@ -11,9 +11,11 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.yaml"
+sys.path.insert(0, str(ROOT))
 
 
 def run(*args: str, timeout: int = 400) -> subprocess.CompletedProcess:
@@ -92,3 +94,18 @@ def test_bad_input_exits_2_with_one_sentence(pipeline_run, tmp_path):
         lines = [x for x in r.stderr.splitlines() if x.strip()]
         assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in r.stderr, (args, r.stderr)
     assert not (tmp_path / "o").exists()
+
+
+def test_demo_runs_every_stage_with_its_sim_settings(tmp_path):
+    """pipeline.demo on a tiny setting: the demo's sim settings reach collection and evaluation."""
+    import pipeline
+
+    settings = {"tasks": ("peg",), "episodes": 1, "steps": 2, "trials": 1,
+                "overrides": ["model.width=32", "model.expert_width=32", "model.n_heads=2", "train.batch_size=4",
+                              "train.warmup_steps=1", "train.val_every=2", "train.ckpt_every=2"]}
+    res = pipeline.demo(tmp_path, device="cpu", settings=settings, progress=False)
+    meta = json.loads((tmp_path / "data" / "meta.json").read_text())
+    assert meta["sim_config"]["pose_scale"] == pipeline.DEMO["sim"]["pose_scale"]
+    assert res["tasks"]["peg"]["trials"] == 1
+    ck = torch.load(tmp_path / "foretac" / "last.pt", weights_only=True)
+    assert json.loads(ck["extra"]["sim_config"])["pose_scale"] == pipeline.DEMO["sim"]["pose_scale"]

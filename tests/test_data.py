@@ -5,6 +5,7 @@ Run: .venv/bin/python -m pytest tests/test_data.py -q
 """
 from __future__ import annotations
 
+import json
 import os
 import sys
 from pathlib import Path
@@ -507,3 +508,37 @@ def test_record_attempt_records_the_expert_label_and_executes_the_action():
     ep2 = data.record_attempt(env2, FakeExpert(env2), "peg", seed=3)
     assert np.allclose(ep["actions"], ep2["actions"] + 1.0)  # recorded: the labels
     assert np.array_equal(ep["state"], ep2["state"])  # executed: the same actions, so the same states
+
+
+def test_simulator_data_from_before_format_2_is_refused(tmp_path):
+    """Old sim folders (detours recorded as actions, old camera) cannot be trained on or resumed; real ones can."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import fakes
+
+    folder = fakes.make_dataset(tmp_path / "old", episodes_per_task=1, steps=10, image_size=8)
+    meta_path = folder / data.META_NAME
+    meta = json.loads(meta_path.read_text())
+    data.read_metadata(folder)  # today's format reads
+    meta["format_version"] = 1
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(UserError, match="format version 1.*collect them again"):
+        data.read_metadata(folder)
+    with pytest.raises(UserError, match="format version 1"):
+        data.collect(["peg"], 1, folder, progress=False, image_size=8, env_factory=fake_factory)
+    meta["env"] = meta["settings"]["env"] = "real"
+    meta_path.write_text(json.dumps(meta))
+    assert data.read_metadata(folder)["env"] == "real"
+
+
+def test_cli_sim_set_errors_exit_2(tmp_path, capsys):
+    import cli
+
+    for args, msg in ((["--sim-set", "pose_scale"], "must be KEY=VALUE"),
+                      (["--sim-set", "a.b=1"], "must name one sim.SimConfig field"),
+                      (["--sim-set", "pose_scale=-1"], "pose_scale"),
+                      (["--sim-set", "pose_scale=.nan"], "finite"),
+                      (["--env", "real", "--sim-set", "pose_scale=0"], "only applies to the simulator")):
+        assert cli.main(["collect", "--tasks", "peg", "--episodes", "1", "--out", str(tmp_path / "o"), *args]) == 2, args
+        err = capsys.readouterr().err
+        assert msg in err and err.count("\n") == 1, (args, err)
+    assert not (tmp_path / "o").exists()
