@@ -469,13 +469,16 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
         raise UserError(f"--workers must be >= 1, got {workers}.")
     if image_size < 8:
         raise UserError(f"--image-size must be >= 8, got {image_size}.")
+    sim_changed: dict = {}
     if env_factory is sim_env_factory:
         import sim
 
         if condition not in sim.CONDITIONS:
             raise UserError(f"unknown condition '{condition}'; the conditions are {', '.join(sim.CONDITIONS)}.")
-        if sim_config:
-            sim_config_from(sim_config)  # a bad key fails here, before any folder is made
+        if sim_config:  # a bad key fails here, before any folder is made
+            sc, default = to_dict(sim_config_from(sim_config)), to_dict(sim.SimConfig())
+            # recorded: only the fields that differ from the defaults, as JSON reads them back
+            sim_changed = json.loads(json.dumps({k: v for k, v in sorted(sc.items()) if v != default[k]}))
             env_factory = functools.partial(sim_env_factory, sim_config=dict(sim_config))
     elif sim_config:
         raise UserError("sim_config only applies to the simulator; pass it without a custom env_factory.")
@@ -488,11 +491,8 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
         raise UserError(f"--episodes {episodes} is too many; at most {ATTEMPTS_PER_TASK // max_attempts_factor} a task.")
     # meta.json is written first with finished=false, so a resumed run cannot mix settings either.
     settings = {"env": "sim", "seed": seed, "condition": condition, "image_size": image_size, "expert": "oracle"}
-    if sim_config:  # only fields that differ from the defaults, as JSON would read them back
-        sc, default = to_dict(sim_config_from(sim_config)), to_dict(sim_config_from(None))
-        changed = {k: v for k, v in sorted(sc.items()) if v != default[k]}
-        if changed:
-            settings["sim"] = json.loads(json.dumps(changed))
+    if sim_changed:  # only when some field differs, so folders collected with the defaults keep their settings
+        settings["sim"] = sim_changed
     old = _read_meta_raw(out)
     if old is not None:
         _refuse_old_sim_data(old, out / META_NAME)
