@@ -98,6 +98,9 @@ class ModelConfig:
     #   linearly (ViT); "conv" runs three stride-2 3×3 convolutions first (Xiao et al. 2021, "Early
     #   convolutions help transformers see better"). Deviation: SigLIP uses linear patches, but it is
     #   pretrained; trained from scratch on ~100 demonstrations the conv stem localizes objects better.
+    stem_channels: tuple[int, ...] = (8, 16, 32)  # output channels of the conv stem's stride-2 3×3
+    #   convolutions, one entry per convolution (each halves the resolution). (16, 32, 64) costs about
+    #   twice the stem's time, 12 % of a training step on 2 CPU cores against 6 %.
     image_shift: int = 2  # training augmentation: each view is translated by up to ± this many pixels
     #   (replicate padding, as in DrQ / Diffusion Policy's random crop); 0 turns it off
     vit_layers: int = 2  # per-view ViT blocks
@@ -141,9 +144,13 @@ class ModelConfig:
             bad.append(f"vision_stem {self.vision_stem!r} must be 'conv' or 'patch'")
         if self.state_encoding not in ("linear", "bins", "bins+linear"):
             bad.append(f"state_encoding {self.state_encoding!r} must be 'linear', 'bins' or 'bins+linear'")
-        if self.vision_stem == "conv" and self.patch_size % 8:
-            bad.append(f"vision_stem 'conv' needs a patch_size that is a multiple of 8 (three stride-2 "
-                       f"convolutions), got {self.patch_size}")
+        if self.vision_stem == "conv":
+            n = len(self.stem_channels)
+            if n < 1 or any(int(c) < 1 for c in self.stem_channels):
+                bad.append(f"stem_channels {list(self.stem_channels)} must be one or more positive channel counts")
+            elif self.patch_size % 2 ** n:
+                bad.append(f"vision_stem 'conv' with {n} stride-2 convolutions (stem_channels) needs a patch_size "
+                           f"that is a multiple of {2 ** n}, got {self.patch_size}")
         if not 0 <= self.image_shift < self.image_size // 2:
             bad.append(f"image_shift {self.image_shift} must lie in [0, image_size/2)")
         if self.width % self.n_heads or self.expert_width % self.n_heads:
@@ -380,12 +387,12 @@ class VisionEncoder(nn.Module):
         n_patches = (cfg.image_size // cfg.patch_size) ** 2
         if cfg.vision_stem == "patch":
             self.patch = nn.Linear(3 * cfg.patch_size ** 2, cfg.width)
-        else:  # three stride-2 convolutions (/8), then one p/8 × p/8 convolution per patch -> a token
-            chans = (3, 16, 32, 64)
+        else:  # n stride-2 convolutions (/2^n), then one p/2^n × p/2^n convolution per patch -> a token
+            chans = (3, *cfg.stem_channels)
             layers: list[nn.Module] = []
             for cin, cout in zip(chans[:-1], chans[1:]):
-                layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.GELU()]
-            k = cfg.patch_size // 8
+                layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.GELU(approximate="tanh")]
+            k = cfg.patch_size // 2 ** len(cfg.stem_channels)
             self.stem = nn.Sequential(*layers, nn.Conv2d(chans[-1], cfg.width, k, stride=k))
         self.pos = nn.Parameter(0.02 * torch.randn(1, n_patches, cfg.width))
         self.view = nn.Parameter(0.02 * torch.randn(cfg.n_cams, 1, cfg.width))

@@ -127,8 +127,12 @@ def _trainable(model: ForeTacVLA) -> list[torch.nn.Parameter]:
 def _make_optimizer(model: ForeTacVLA, cfg: foretac.TrainConfig) -> torch.optim.Optimizer:
     decay = [p for p in _trainable(model) if p.dim() >= 2]
     no_decay = [p for p in _trainable(model) if p.dim() < 2]  # norms, biases, embeddings' offsets
+    # The fused kernel updates all ~230 tensors in one pass: 2.7 ms instead of 13 ms per step on 2 CPU
+    # cores (7 % of a training step); same update rule, and its state_dict is the standard one.
+    fused = all(p.device.type in ("cpu", "cuda") for p in decay + no_decay)
     return torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
-                              {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr, betas=(0.9, 0.95))
+                              {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr, betas=(0.9, 0.95),
+                             fused=fused or None)
 
 
 def step_seed(seed: int, rank: int, step: int) -> int:
@@ -684,7 +688,6 @@ def speed(config: str | Path, device: str = "auto", steps: int = 30, latency_cal
 
     synth = to_device(_synthetic_batch(m, B), dev)
     timed(lambda: step(synth), 3)  # warm-up
-    model_only = timed(lambda: step(synth), steps)
 
     with tempfile.TemporaryDirectory() as tmp:
         if data_dir is None:  # a small dataset in the real format, 64×64, 8 episodes × 300 steps
@@ -706,7 +709,12 @@ def speed(config: str | Path, device: str = "auto", steps: int = 30, latency_cal
                                  cache_dir=Path(tmp) / "cache", delta_dims=dd)
         it = data.BatchSampler(len(ds), B, 0).iter_from(0)
         load = timed(lambda: ds.get_batch(next(it)), steps)
-        pipe = timed(lambda: step(to_device(ds.get_batch(next(it)), dev)), steps)
+        # Model-only and pipeline steps alternate, so that a slow spell of a shared machine slows both
+        # and their ratio stays meaningful.
+        model_only, pipe = [], []
+        for _ in range(steps):
+            model_only += timed(lambda: step(synth), 1)
+            pipe += timed(lambda: step(to_device(ds.get_batch(next(it)), dev)), 1)
         ds.close()
 
     model.eval()

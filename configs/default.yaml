@@ -9,6 +9,7 @@ model:
   n_heads: 4
   patch_size: 16
   vision_stem: conv
+  stem_channels: [8, 16, 32]
   image_shift: 2
   vit_layers: 2
   vl_layers: 2

@@ -382,6 +382,10 @@ def test_config_errors_name_the_key(tmp_path):
         foretac.load_config(SMOKE, ["model.variant=magic"])
     with pytest.raises(UserError, match="patch_size"):
         foretac.load_config(SMOKE, ["model.patch_size=5"])
+    with pytest.raises(UserError, match="multiple of 16"):  # four stride-2 convolutions need patch 16k
+        foretac.load_config(SMOKE, ["model.patch_size=8", "model.image_size=64", "model.stem_channels=[4, 4, 4, 4]"])
+    with pytest.raises(UserError, match="stem_channels"):
+        foretac.load_config(SMOKE, ["model.stem_channels=[]"])
     p = tmp_path / "c.yaml"
     p.write_text("trian:\n  steps: 3\n")
     with pytest.raises(UserError, match="trian"):
@@ -439,10 +443,11 @@ def test_image_shift_only_in_training():
     assert loss_with(model, batch, 0.5, seed=3)[1]["action_loss"] == pytest.approx(without, rel=1e-6)
 
 
-@pytest.mark.parametrize("stem", ["conv", "patch"])
+@pytest.mark.parametrize("stem", ["conv", "conv4", "patch"])
 def test_vision_stem_tokens_see_their_own_patch(stem):
     """One token per patch and view; changing one corner patch moves that corner's token most."""
-    cfg = make_cfg("vla", f"model.vision_stem={stem}").model
+    extra = ["model.stem_channels=[4, 8, 8, 16]"] if stem == "conv4" else []
+    cfg = make_cfg("vla", f"model.vision_stem={stem.rstrip('4')}", *extra).model
     torch.manual_seed(0)
     enc = foretac.VisionEncoder(cfg).eval()
     enc.blocks = torch.nn.ModuleList()  # the stem and embeddings only, before attention mixes tokens
