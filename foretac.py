@@ -99,8 +99,9 @@ class ModelConfig:
     #   convolutions help transformers see better"). Deviation: SigLIP uses linear patches, but it is
     #   pretrained; trained from scratch on ~100 demonstrations the conv stem localizes objects better.
     stem_channels: tuple[int, ...] = (8, 16, 32)  # output channels of the conv stem's stride-2 3×3
-    #   convolutions, one entry per convolution (each halves the resolution). (16, 32, 64) costs about
-    #   twice the stem's time, 12 % of a training step on 2 CPU cores against 6 %.
+    #   convolutions, one entry per convolution (each halves the resolution). (16, 32, 64), the stem
+    #   before this key existed, costs 20-25 ms of a ~150 ms training step on 2 CPU cores, this one 11 ms;
+    #   on the demo setting they scored 5/40 and 4/40 (README).
     image_shift: int = 2  # training augmentation: each view is translated by up to ± this many pixels
     #   (replicate padding, as in DrQ / Diffusion Policy's random crop); 0 turns it off
     vit_layers: int = 2  # per-view ViT blocks
@@ -884,16 +885,27 @@ def read_checkpoint(path: str | Path) -> dict:
     return ck
 
 
+def checkpoint_config(ck: dict) -> Config:
+    """The Config a checkpoint was trained with, filling keys added since it was written with the
+    value the code had then (not today's default), so that older checkpoints rebuild the same model."""
+    conf = {**ck["config"], "model": dict(ck["config"].get("model", {}))}
+    if conf["model"].get("vision_stem") == "conv" and "stem_channels" not in conf["model"]:
+        conf["model"]["stem_channels"] = [16, 32, 64]  # the conv stem before `stem_channels` existed
+    return from_dict(Config, conf)
+
+
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[ForeTacVLA, Config, dict]:
     """-> (model in eval mode on `device`, its Config, the raw checkpoint dict). Checks that weights fit the config."""
     ck = read_checkpoint(path)
-    cfg = from_dict(Config, ck["config"])
+    cfg = checkpoint_config(ck)
     model = ForeTacVLA(cfg)
     own = model.state_dict()
     missing = sorted(set(own) - set(ck["model"]))
     unexpected = sorted(set(ck["model"]) - set(own))
-    if missing or unexpected:
-        what = f"missing {missing[:3]}" if missing else f"unexpected {unexpected[:3]}"
+    reshaped = [k for k in own if k in ck["model"] and own[k].shape != ck["model"][k].shape]
+    if missing or unexpected or reshaped:
+        what = (f"missing {missing[:3]}" if missing else f"unexpected {unexpected[:3]}" if unexpected else
+                f"'{reshaped[0]}' has shape {list(ck['model'][reshaped[0]].shape)}, the config gives {list(own[reshaped[0]].shape)}")
         raise UserError(f"checkpoint '{path}' does not fit its own config ({what}); it was written by another version.")
     model.load_state_dict(ck["model"])
     return model.to(device).eval(), cfg, ck

@@ -169,7 +169,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
         if not last_path.is_file():
             raise UserError(f"--resume was given but '{last_path}' does not exist; drop --resume to start a new run.")
         ck = foretac.read_checkpoint(last_path)
-        old = foretac.from_dict(Config, ck["config"])
+        old = foretac.checkpoint_config(ck)
         diff = foretac.config_diff(old, cfg, ("model", "train"))
         if diff:
             raise UserError(f"cannot resume '{last_path}': its config differs in {', '.join(diff)}; "

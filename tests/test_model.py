@@ -371,6 +371,26 @@ def test_checkpoint_errors(tmp_path):
     foretac.save_checkpoint(tmp_path / "a.pt", make_model("vla"), cfg, {}, step=0)
     with pytest.raises(UserError, match="does not fit"):
         foretac.load_checkpoint(tmp_path / "a.pt")
+    # the same names with other shapes: a wider stem under a narrower config
+    foretac.save_checkpoint(tmp_path / "b.pt", make_model("vla", "model.stem_channels=[8, 16, 32]"),
+                            make_cfg("vla", "model.stem_channels=[4, 8, 16]"), {}, step=0)
+    with pytest.raises(UserError, match="does not fit its own config .*has shape"):
+        foretac.load_checkpoint(tmp_path / "b.pt")
+
+
+def test_checkpoint_from_before_stem_channels_rebuilds_the_old_stem(tmp_path):
+    """A config without `stem_channels` was written when the conv stem had 16/32/64 channels."""
+    cfg = make_cfg("vla", "model.vision_stem=conv", "model.stem_channels=[16, 32, 64]")
+    model = make_model("vla", "model.vision_stem=conv", "model.stem_channels=[16, 32, 64]")
+    path = tmp_path / "old.pt"
+    foretac.save_checkpoint(path, model, cfg, {}, step=3)
+    ck = torch.load(path, weights_only=True)
+    del ck["config"]["model"]["stem_channels"]
+    torch.save(ck, path)
+    loaded, cfg2, _ = foretac.load_checkpoint(path)
+    assert cfg2.model.stem_channels == (16, 32, 64)
+    batch = make_batch(cfg.model)
+    assert torch.equal(sample(model, batch), sample(loaded, batch))
 
 
 def test_config_errors_name_the_key(tmp_path):
