@@ -206,7 +206,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         import foretac
         import robot
 
-        size = foretac.from_dict(foretac.Config, foretac.read_checkpoint(args.ckpt)["config"]).model.image_size
+        size = foretac.checkpoint_config(foretac.read_checkpoint(args.ckpt)).model.image_size
         rcfg = dataclasses.replace(robot.load_robot_config(args.robot), image_size=(size, size))  # the model's size
 
         def make_env(task: str):

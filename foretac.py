@@ -95,8 +95,8 @@ class ModelConfig:
     n_heads: int = 4
     patch_size: int = 16  # 64/16 -> 4×4 = 16 tokens per view
     vision_stem: Literal["conv", "patch"] = "conv"  # how a patch becomes a token: "patch" embeds its pixels
-    #   linearly (ViT); "conv" runs three stride-2 3×3 convolutions first (Xiao et al. 2021, "Early
-    #   convolutions help transformers see better"). Deviation: SigLIP uses linear patches, but it is
+    #   linearly (ViT); "conv" runs stride-2 3×3 convolutions first, one per `stem_channels` entry
+    #   (Xiao et al. 2021, "Early convolutions help transformers see better"). Deviation: SigLIP uses linear patches, but it is
     #   pretrained; trained from scratch on ~100 demonstrations the conv stem localizes objects better.
     stem_channels: tuple[int, ...] = (8, 16, 32)  # output channels of the conv stem's stride-2 3×3
     #   convolutions, one entry per convolution (each halves the resolution). (16, 32, 64), the stem
@@ -840,7 +840,7 @@ class ForeTacVLA(nn.Module):
         bad = [k for k in state if k in own and own[k].shape != state[k].shape]
         if bad:
             raise UserError(f"the init checkpoint does not fit this model (e.g. '{bad[0]}' has shape "
-                            f"{list(state[bad[0]].shape)}, expected {list(own[bad[0]].shape)}); use the same backbone sizes.")
+                            f"{list(state[bad[0]].shape)}, expected {list(own[bad[0]].shape)}); use the same backbone sizes (width, stem_channels, layers).")
         loaded = [k for k in own if k in state]
         with torch.no_grad():
             for k in loaded:
@@ -887,7 +887,9 @@ def read_checkpoint(path: str | Path) -> dict:
 
 def checkpoint_config(ck: dict) -> Config:
     """The Config a checkpoint was trained with, filling keys added since it was written with the
-    value the code had then (not today's default), so that older checkpoints rebuild the same model."""
+    value the code had then (not today's default), so that older checkpoints rebuild the same layers.
+    (One thing is not restored: the stem's GELU is now the tanh approximation, within 5e-4 of the exact
+    GELU those checkpoints were trained with.)"""
     conf = {**ck["config"], "model": dict(ck["config"].get("model", {}))}
     if conf["model"].get("vision_stem") == "conv" and "stem_channels" not in conf["model"]:
         conf["model"]["stem_channels"] = [16, 32, 64]  # the conv stem before `stem_channels` existed

@@ -127,12 +127,20 @@ def _trainable(model: ForeTacVLA) -> list[torch.nn.Parameter]:
 def _make_optimizer(model: ForeTacVLA, cfg: foretac.TrainConfig) -> torch.optim.Optimizer:
     decay = [p for p in _trainable(model) if p.dim() >= 2]
     no_decay = [p for p in _trainable(model) if p.dim() < 2]  # norms, biases, embeddings' offsets
-    # The fused kernel updates all ~230 tensors in one pass: 2.7 ms instead of 13 ms per step on 2 CPU
+    # The fused kernel updates all ~230 tensors in one pass: 2.7 ms instead of 13.5 ms per step on 2 CPU
     # cores (7 % of a training step); same update rule, and its state_dict is the standard one.
     fused = all(p.device.type in ("cpu", "cuda") for p in decay + no_decay)
     return torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
                               {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr, betas=(0.9, 0.95),
                              fused=fused or None)
+
+
+def load_optimizer_state(opt: torch.optim.Optimizer, state: dict) -> None:
+    """`opt.load_state_dict(state)`, keeping this optimizer's choice of kernel: load_state_dict restores
+    the saved groups' flags, so a run saved by the non-fused AdamW would otherwise resume without it."""
+    opt.load_state_dict(state)
+    for group in opt.param_groups:
+        group["fused"] = opt.defaults.get("fused")
 
 
 def step_seed(seed: int, rank: int, step: int) -> int:
@@ -210,7 +218,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
     step, best = 0, float("inf")
     if ck is not None:
         model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
+        load_optimizer_state(opt, ck["optimizer"])
         step, best = ck["step"], ck["extra"].get("best_val", float("inf"))
     ddp = torch.nn.parallel.DistributedDataParallel(model) if dist.enabled else model
     norm_state = normalizer.state_dict()

@@ -351,3 +351,15 @@ def test_cli_corrupted_episode_is_named(dataset, tmp_path, capsys):
 
 def test_cli_variants_list_matches_model():
     assert cli.VARIANTS == foretac.VARIANTS
+
+
+def test_optimizer_state_from_a_non_fused_run_resumes_on_the_fused_kernel():
+    """load_state_dict restores the saved groups' `fused` flag; resuming keeps this optimizer's kernel."""
+    cfg = foretac.load_config(SMOKE)
+    torch.manual_seed(0)
+    model = foretac.ForeTacVLA(cfg)
+    new = pipeline._make_optimizer(model, cfg.train)
+    old = torch.optim.AdamW([{"params": g["params"]} for g in new.param_groups], lr=1e-3)  # before fused AdamW
+    assert new.defaults["fused"] is True and old.param_groups[0]["fused"] is None
+    pipeline.load_optimizer_state(new, old.state_dict())
+    assert all(g["fused"] is True for g in new.param_groups)
