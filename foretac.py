@@ -837,7 +837,7 @@ class ForeTacVLA(nn.Module):
         A shape mismatch on a shared name means an incompatible config and is a UserError.
         """
         own = self.state_dict()
-        bad = [k for k in state if k in own and own[k].shape != state[k].shape]
+        bad = reshaped_tensors(own, state)
         if bad:
             raise UserError(f"the init checkpoint does not fit this model (e.g. '{bad[0]}' has shape "
                             f"{list(state[bad[0]].shape)}, expected {list(own[bad[0]].shape)}); use the same backbone sizes (width, stem_channels, layers).")
@@ -885,6 +885,11 @@ def read_checkpoint(path: str | Path) -> dict:
     return ck
 
 
+def reshaped_tensors(own: dict[str, torch.Tensor], other: dict[str, torch.Tensor]) -> list[str]:
+    """Names the two state dicts share whose tensors differ in shape (an incompatible config)."""
+    return [k for k in own if k in other and own[k].shape != other[k].shape]
+
+
 def checkpoint_config(ck: dict) -> Config:
     """The Config a checkpoint was trained with, filling keys added since it was written with the
     value the code had then (not today's default), so that older checkpoints rebuild the same layers.
@@ -904,7 +909,7 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tup
     own = model.state_dict()
     missing = sorted(set(own) - set(ck["model"]))
     unexpected = sorted(set(ck["model"]) - set(own))
-    reshaped = [k for k in own if k in ck["model"] and own[k].shape != ck["model"][k].shape]
+    reshaped = reshaped_tensors(own, ck["model"])
     if missing or unexpected or reshaped:
         what = (f"missing {missing[:3]}" if missing else f"unexpected {unexpected[:3]}" if unexpected else
                 f"'{reshaped[0]}' has shape {list(ck['model'][reshaped[0]].shape)}, the config gives {list(own[reshaped[0]].shape)}")

@@ -506,7 +506,7 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
                         f"the collection seeds (default {foretac.EvalConfig().seed}).")
     sim_cfg = None
     if make_env is None and ck["extra"].get("sim_config") not in (None, "null"):
-        sim_cfg = foretac.from_dict(sim.SimConfig, json.loads(ck["extra"]["sim_config"]), prefix="sim_config")
+        sim_cfg = data.sim_config_from(json.loads(ck["extra"]["sim_config"]))
     run_id = {"ckpt": str(ckpt), "ckpt_step": int(ck["step"]), "condition": condition, "replan": policy.replan}
     out = Path(out_dir)
     log = out / "episodes.jsonl"
