@@ -1,4 +1,8 @@
-"""Small helpers shared by every module: user-facing errors, typed config from YAML, atomic writes.
+"""The project's shared vocabulary and small helpers; imports nothing but the standard library.
+
+- The names every module agrees on: `TASKS`, `CONDITIONS`, `Variant` / `VARIANTS`, `INSTRUCTIONS`.
+  They live here, torch- and pybullet-free, so `cli.py --help`, the simulator and the robot read the
+  same lists without importing the model.
 
 - `UserError` is what a *user* mistake raises (bad path, bad key, missing optional library,
   unreachable robot). `cli.py` catches it, prints its one-sentence message and exits with status 2.
@@ -18,7 +22,18 @@ import tempfile
 import types
 import typing
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterator, Literal, Sequence
+
+TASKS = ("peg", "chip", "cap", "wipe")  # fixed order: collect's seed blocks and eval's seeds are indexed by it
+CONDITIONS = ("normal", "low_light", "clutter")  # paper Sec. IV-D: normal, low illumination, visual clutter
+Variant = Literal["foretac", "vla", "film", "gate", "concat", "cross", "cross_forecast"]  # foretac.ModelConfig
+VARIANTS: tuple[str, ...] = typing.get_args(Variant)
+INSTRUCTIONS = {  # one sentence per task, the same in the simulator and on the real cell
+    "peg": "insert the peg into the hole",
+    "chip": "pick up the chip and place it in the tray",
+    "cap": "unscrew the bottle cap and lift it off",
+    "wipe": "wipe the marks off the board",
+}
 
 
 class UserError(Exception):
@@ -188,3 +203,25 @@ def require(module: str, package: str, purpose: str) -> Any:
     except ImportError:
         raise UserError(f"{purpose} needs the optional package '{package}'; install it with `pip install {package}` "
                         f"(or `pip install -r requirements-robot.txt`).") from None
+
+
+def append_jsonl(path: str | os.PathLike, record: dict) -> None:
+    """Append `record` as one JSON line and fsync, so a crash loses at most the line being written."""
+    import json
+
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def parse_names(spec: str, valid: Sequence[str], what: str, all_word: str | None = "all") -> list[str]:
+    """Comma-separated names from `valid` (or `all_word` for all of them); a UserError names the bad one."""
+    if all_word is not None and spec.strip() == all_word:
+        return list(valid)
+    got = [s.strip() for s in spec.split(",") if s.strip()]
+    bad = [g for g in got if g not in valid]
+    if bad or not got:
+        also = f" or '{all_word}'" if all_word is not None else ""
+        raise UserError(f"unknown {what} '{bad[0] if bad else spec}'; choose from {', '.join(valid)}{also}.")
+    return got

@@ -102,6 +102,25 @@ def episode_problem(ep: dict, keys: Sequence[str] = ARRAY_KEYS) -> str | None:
     return None
 
 
+def make_episode(frames: dict[str, Sequence[np.ndarray]], *, task: str, instruction: str, seed: int, success: bool,
+                 env: str, interrupted: bool = False) -> dict:
+    """The episode dict of the file format from per-step frames, for every recorder (sim and real).
+
+    frames: {"images": T x [V, C, H, W] uint8, "state": T x [S], "actions": T x [A], "tactile": T x [P, 7, 4]},
+    where action t is the one recorded for observation t. Stacked to [T, ...]; a malformed episode is a
+    ValueError naming what is wrong (see `episode_problem`).
+    """
+    ep: dict[str, Any] = {"images": np.stack(frames["images"]).astype(np.uint8, copy=False)}  # [T, V, C, H, W]
+    for k in ("state", "actions", "tactile"):
+        ep[k] = np.stack(frames[k]).astype(np.float32, copy=False)  # [T, S] / [T, A] / [T, P, 7, 4]
+    ep.update(task=str(task), instruction=str(instruction), seed=int(seed), success=bool(success), env=str(env),
+              interrupted=bool(interrupted), format_version=FORMAT_VERSION)
+    problem = episode_problem(ep)
+    if problem:
+        raise ValueError(f"episode of {task}, seed {seed}, is malformed: {problem}")
+    return ep
+
+
 def save_episode(path: str | os.PathLike, episode: dict) -> Path:
     """Write one episode atomically as a compressed .npz (the name must end in .npz)."""
     path = Path(path)
@@ -301,10 +320,8 @@ def record_attempt(env: Any, expert: Any, task: str, seed: int) -> dict:
         obs, _, terminated, truncated, info = env.step(action)
         if terminated or truncated:
             break
-    ep = {k: np.stack(v) for k, v in frames.items()}  # [T, ...]
-    ep.update(task=task, instruction=instruction, seed=int(seed), success=bool(info.get("success", False)),
-              env="sim", interrupted=False, format_version=FORMAT_VERSION)
-    return ep
+    return make_episode(frames, task=task, instruction=instruction, seed=seed,
+                        success=bool(info.get("success", False)), env="sim")
 
 
 class _AttemptRunner:
