@@ -225,3 +225,15 @@ def parse_names(spec: str, valid: Sequence[str], what: str, all_word: str | None
         also = f" or '{all_word}'" if all_word is not None else ""
         raise UserError(f"unknown {what} '{bad[0] if bad else spec}'; choose from {', '.join(valid)}{also}.")
     return got
+
+
+def format_table(header: Sequence[str], rows: Sequence[Sequence[Any]], left: int = 1) -> str:
+    """An aligned text table: a header, a rule, one line per row; the first `left` columns are
+    left-aligned (names), the others right-aligned (numbers). Every table the commands print uses it."""
+    cells = [[str(c) for c in header]] + [[str(c) for c in r] for r in rows]
+    if any(len(r) != len(header) for r in cells):
+        raise ValueError(f"every row needs {len(header)} cells")
+    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
+    fmt = lambda r: "  ".join(c.ljust(w) if i < left else c.rjust(w)  # noqa: E731
+                              for i, (c, w) in enumerate(zip(r, widths))).rstrip()
+    return "\n".join([fmt(cells[0]), "  ".join("-" * w for w in widths)] + [fmt(r) for r in cells[1:]])
