@@ -17,11 +17,10 @@ This is the only file that parses command-line arguments.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
-from common import UserError, parse_override
-
-VARIANTS = ("foretac", "vla", "film", "gate", "concat", "cross", "cross_forecast")  # = foretac.VARIANTS, without importing torch for --help
+from common import CONDITIONS, TASKS, VARIANTS, UserError, format_table, parse_names, parse_override
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,7 +45,7 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="data/demos", help="folder of the episode files")
     p.add_argument("--workers", type=int, default=2, help="simulator processes; the data does not depend on it")
     p.add_argument("--seed", type=int, default=0, help="base seed of the attempts")
-    p.add_argument("--condition", default="normal", help="sim condition (see sim.CONDITIONS)")
+    p.add_argument("--condition", default="normal", help="sim condition: " + ", ".join(CONDITIONS))
     p.add_argument("--image-size", type=int, default=64, help="camera image height = width in sim")
     p.add_argument("--sim-set", action="append", default=[], metavar="KEY=VALUE",
                    help="simulator setting (a sim.SimConfig field), e.g. pose_scale=0; eval reuses it")
@@ -81,7 +80,7 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ckpt", required=True, help="checkpoint written by `train`")
     p.add_argument("--tasks", default="all", help="comma-separated tasks, or 'all'")
     p.add_argument("--trials", type=int, default=20, help="trials per task (paper: 20)")
-    p.add_argument("--condition", default="normal", help="normal | low_light | clutter")
+    p.add_argument("--condition", default="normal", help=" | ".join(CONDITIONS))
     p.add_argument("--seed", type=int, default=None, help="first evaluation seed (default: eval.seed of the checkpoint)")
     p.add_argument("--replan", type=int, default=None, help="query the policy every N steps (default: eval.replan)")
     p.add_argument("--record", default=None, metavar="DIR", help="write one GIF per episode here")
@@ -111,7 +110,7 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--tasks", default="all")
     p.add_argument("--trials", type=int, default=20)
-    p.add_argument("--conditions", default="normal", help="comma-separated: normal, low_light, clutter")
+    p.add_argument("--conditions", default="normal", help="comma-separated: " + ", ".join(CONDITIONS))
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_bench)
@@ -124,23 +123,24 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
+    import collect
     import data
 
     if args.task and args.tasks and args.tasks.split(",") != [args.task]:
         raise UserError("pass either --tasks or --task, not both.")
-    spec = args.task or args.tasks or "all"
-    tasks = list(data.SEED_TASKS) if spec == "all" else [t.strip() for t in spec.split(",") if t.strip()]
+    tasks = parse_names(args.task or args.tasks or "all", TASKS, "task")
     if args.env == "real" and args.sim_set:
         raise UserError("--sim-set only applies to the simulator; drop it with --env real.")
     if args.env == "real":
         try:
             import robot
+            import robot_tools
         except ImportError as e:
             raise UserError(f"--env real needs robot.py and its dependencies ({e}); "
                             f"install them with `pip install -r requirements-robot.txt`.") from None
         cfg = robot.load_robot_config(args.robot)
         for task in tasks:
-            robot.record_demos(cfg, task, args.episodes, args.out, mode=args.mode, dry_run=args.dry_run, yes=args.yes)
+            robot_tools.record_demos(cfg, task, args.episodes, args.out, mode=args.mode, dry_run=args.dry_run, yes=args.yes)
         meta = data.index_folder(args.out, env="real", fps=cfg.control_hz)
         print(f"{len(meta['episodes'])} successful demonstrations indexed in {args.out}/{data.META_NAME}")
         return 0
@@ -152,30 +152,19 @@ def cmd_collect(args: argparse.Namespace) -> int:
         if len(key) != 1:
             raise UserError(f"--sim-set '{item}' must name one sim.SimConfig field, e.g. pose_scale=0.")
         sim_config[key[0]] = value
-    summary = data.collect(tasks, args.episodes, args.out, workers=args.workers, seed=args.seed,
-                           condition=args.condition, image_size=args.image_size, progress=not args.no_progress,
-                           sim_config=sim_config or None)
-    print(f"{'task':<8}{'episodes':>10}{'attempts':>10}{'expert':>9}")
-    for task, r in summary["tasks"].items():
-        print(f"{task:<8}{r['episodes']:>10}{r['attempts']:>10}{r['success_rate']:>9.0%}")
+    summary = collect.collect(tasks, args.episodes, args.out, workers=args.workers, seed=args.seed,
+                              condition=args.condition, image_size=args.image_size, progress=not args.no_progress,
+                              sim_config=sim_config or None)
+    print(format_table(["task", "episodes", "attempts", "expert"],
+                       [[task, r["episodes"], r["attempts"], f"{r['success_rate']:.0%}"] for task, r in summary["tasks"].items()]))
     print(f"{summary['successes_run']} new episodes in {summary['seconds']:.0f} s "
           f"({summary['episodes_per_s']:.2f} episodes/s) -> {summary['out']}")
     return 0
 
 
-def _tasks(spec: str) -> list[str]:
-    import sim
-
-    tasks = list(sim.TASKS) if spec == "all" else [t.strip() for t in spec.split(",") if t.strip()]
-    bad = [t for t in tasks if t not in sim.TASKS]
-    if bad or not tasks:
-        raise UserError(f"unknown task '{bad[0] if bad else spec}'; choose from {', '.join(sim.TASKS)} or 'all'.")
-    return tasks
-
-
 def cmd_train(args: argparse.Namespace) -> int:
-    import foretac
-    import pipeline
+    import config
+    import train
 
     overrides = list(args.set)
     if args.variant:
@@ -186,9 +175,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         overrides.append(f"train.init={args.init}")
     if args.device:
         overrides.append(f"device={args.device}")
-    cfg = foretac.load_config(args.config, overrides)
-    s = pipeline.train(args.data, args.out, cfg, resume=args.resume, stop_at=args.stop_at, progress=not args.no_progress)
-    if int(__import__("os").environ.get("RANK", "0")) == 0:
+    cfg = config.load_config(args.config, overrides)
+    s = train.train(args.data, args.out, cfg, resume=args.resume, stop_at=args.stop_at, progress=not args.no_progress)
+    if int(os.environ.get("RANK", "0")) == 0:  # under torchrun only rank 0 reports
         print(f"trained {s['variant']} to step {s['step']}/{s['steps']} in {s['wall_s']} s "
               f"({s['samples_per_s']} samples/s); checkpoint {s['last']}")
     return 0
@@ -196,7 +185,12 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     import pathlib
-    import pipeline
+
+    import evaluate
+
+    tasks = parse_names(args.tasks, TASKS, "task")
+    if args.env == "sim" and args.condition not in CONDITIONS:
+        raise UserError(f"unknown condition '{args.condition}'; choose from {', '.join(CONDITIONS)}.")
 
     out = args.out or str(pathlib.Path(args.ckpt).parent / f"eval_{args.condition}")
     make_env = None
@@ -211,15 +205,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
         def make_env(task: str):
             return robot.RealEnv(rcfg, task=task, dry_run=args.dry_run, yes=args.yes)
-    else:
-        import sim
-
-        if args.condition not in sim.CONDITIONS:
-            raise UserError(f"unknown condition '{args.condition}'; choose from {', '.join(sim.CONDITIONS)}.")
-    res = pipeline.evaluate(args.ckpt, _tasks(args.tasks), args.trials, out, condition=args.condition,
+    res = evaluate.evaluate(args.ckpt, tasks, args.trials, out, condition=args.condition,
                             seed=args.seed, record_dir=args.record, device=args.device, replan=args.replan,
                             make_env=make_env, progress=not args.no_progress)
-    print(pipeline.format_table([res]))
+    print(evaluate.results_table([res]))
     print(f"results: {out}/results.json, episodes: {out}/episodes.jsonl")
     return 0
 
@@ -233,32 +222,27 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     import pipeline
-    import sim
 
-    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
-    bad = [v for v in variants if v not in VARIANTS]
-    if bad or not variants:
-        raise UserError(f"unknown variant '{bad[0] if bad else args.variants}'; choose from {', '.join(VARIANTS)}.")
-    conditions = [c.strip() for c in args.conditions.split(",") if c.strip()]
-    badc = [c for c in conditions if c not in sim.CONDITIONS]
-    if badc:
-        raise UserError(f"unknown condition '{badc[0]}'; choose from {', '.join(sim.CONDITIONS)}.")
+    variants = parse_names(args.variants, VARIANTS, "variant", all_word=None)
+    conditions = parse_names(args.conditions, CONDITIONS, "condition", all_word=None)
+    tasks = parse_names(args.tasks, TASKS, "task")
+
     overrides = list(args.set) + ([f"train.steps={args.steps}"] if args.steps is not None else [])
-    pipeline.bench(args.data, args.out, variants, args.config, overrides, _tasks(args.tasks), args.trials, conditions,
+    pipeline.bench(args.data, args.out, variants, args.config, overrides, tasks, args.trials, conditions,
                    args.device, progress=not args.no_progress)
     return 0
 
 
 def cmd_speed(args: argparse.Namespace) -> int:
     import json
+
     import pipeline
+    from common import atomic_write_text
 
     res = pipeline.speed(args.config, device=args.device)
     text = json.dumps(res, indent=2)
     print(text)
     if args.out:
-        from common import atomic_write_text
-
         atomic_write_text(args.out, text)
     return 0
 
@@ -269,9 +253,9 @@ def cmd_speed(args: argparse.Namespace) -> int:
 def add_sim_commands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("experts", help="success table of the scripted controllers (oracle / nominal / tactile)")
     p.add_argument("--trials", type=int, default=20, help="episodes per task, controller and condition (default: %(default)s)")
-    p.add_argument("--tasks", default="peg,chip,cap,wipe", help="comma-separated tasks (default: %(default)s)")
+    p.add_argument("--tasks", default=",".join(TASKS), help="comma-separated tasks (default: %(default)s)")
     p.add_argument("--modes", default="oracle,nominal,tactile", help="comma-separated controllers (default: %(default)s)")
-    p.add_argument("--conditions", default="normal,low_light,clutter", help="comma-separated conditions (default: %(default)s)")
+    p.add_argument("--conditions", default=",".join(CONDITIONS), help="comma-separated conditions (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="episode i uses seed SEED + i (default: %(default)s)")
     p.add_argument("--out", default=None, help="also write the table as JSON to this file")
     p.set_defaults(func=cmd_experts)
@@ -282,27 +266,18 @@ def cmd_experts(args: argparse.Namespace) -> int:
 
     import sim
     from common import atomic_write_text
+    from tasks import MODES
 
-    def names(spec: str, valid: tuple, what: str) -> list[str]:
-        got = [s.strip() for s in spec.split(",") if s.strip()]
-        bad = [g for g in got if g not in valid]
-        if bad or not got:
-            raise UserError(f"unknown {what} '{bad[0] if bad else spec}'; choose from {', '.join(valid)}.")
-        return got
-
-    tasks = names(args.tasks, sim.TASKS, "task")
-    modes = names(args.modes, sim.MODES, "controller")
-    conditions = names(args.conditions, sim.CONDITIONS, "condition")
+    tasks = parse_names(args.tasks, TASKS, "task", all_word=None)
+    modes = parse_names(args.modes, MODES, "controller", all_word=None)
+    conditions = parse_names(args.conditions, CONDITIONS, "condition", all_word=None)
     if args.trials < 1:
         raise UserError(f"--trials must be at least 1, got {args.trials}.")
     table = sim.run_experts(tasks, modes, conditions, args.trials, seed=args.seed, progress=True)
-    width = max(max(len(c) for c in conditions), len(f"{args.trials}/{args.trials} (100%)")) + 2
-    print(f"{'task':<6} {'controller':<10}" + "".join(f"{c:>{width}}" for c in conditions))
-    for task in tasks:
-        for mode in modes:
-            cells = [table[task][mode][c] for c in conditions]
-            text = [f"{x['successes']}/{x['trials']} ({100 * x['success_rate']:.0f}%)" for x in cells]
-            print(f"{task:<6} {mode:<10}" + "".join(f"{t:>{width}}" for t in text))
+    rows = [[task, mode, *(f"{x['successes']}/{x['trials']} ({100 * x['success_rate']:.0f}%)"
+                           for x in (table[task][mode][c] for c in conditions))]
+            for task in tasks for mode in modes]
+    print(format_table(["task", "controller", *conditions], rows, left=2))
     if args.out:
         doc = {"trials": args.trials, "seed": args.seed, "targets": {"oracle": ">= 0.9", "tactile": ">= 0.8",
                                                                      "nominal": "<= 0.5"}, "table": table}
@@ -326,16 +301,18 @@ def add_robot_commands(sub: argparse._SubParsersAction) -> None:
 
 def cmd_robot_check(args: argparse.Namespace) -> int:
     import robot
+    import robot_tools
 
-    robot.robot_check(robot.load_robot_config(args.robot))
+    robot_tools.robot_check(robot.load_robot_config(args.robot))
     print("all parts answered; nothing was moved.")
     return 0
 
 
 def cmd_calibrate_tactile(args: argparse.Namespace) -> int:
     import robot
+    import robot_tools
 
-    robot.calibrate_tactile(robot.load_robot_config(args.robot), args.out)
+    robot_tools.calibrate_tactile(robot.load_robot_config(args.robot), args.out)
     return 0
 
 

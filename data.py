@@ -1,60 +1,46 @@
 """Demonstrations on disk, the dataset `train` reads, and the normalization statistics.
 
-Axis letters used in the shape comments:
-    T  time steps of one episode          N  rows of a dataset (all steps of all its episodes)
-    B  batch                              V  cameras (2: external, wrist)
-    C  colour channels (3)                H, W  image height, width
-    S  state dims (7)                     A  action dims (7: 6 joint targets + gripper)
-    P  tactile pads (2), each 7x4 taxels  K  tactile history frames (10)
-    F  forecast offsets (4: t+5..t+20)    L  action chunk length (the horizon, 20)
+Shape comments use the axis letters of the glossary at the top of foretac.py; here T is the time
+steps of one episode and N the rows of a dataset (all steps of all its episodes, back to back).
 
 Design choices:
 - One compressed `.npz` per episode, written to a temporary name and renamed, so an interrupted
-  `collect` leaves only whole files. `meta.json` beside them records how they were made; `train`
-  checks it. A file that fails to load is named in a one-sentence `UserError`.
-- `collect` runs the scripted `oracle` expert of `sim.py`. Attempt j of a task uses the seed
-  `attempt_seed(seed, task, j)`; attempts are handed out in order of j and never more than the
-  episodes still missing, so the kept episodes are the first successful attempts whatever the
-  number of workers. Failed attempts go to `attempts.jsonl` and are not retried on resume.
+  recording leaves only whole files. `meta.json` beside them records how they were made; `train`
+  checks it. A file that fails to load is named in a one-sentence `UserError`, and so is a folder
+  or a file of another format version: there is no conversion, the demonstrations are collected again.
 - Training reads a cache made once per set of episode files: images decompressed into one flat
   uint8 file read with `os.preadv` (no memory map, so the pages stay in the page cache and not in
   the resident set of the trainer), the small arrays held in memory already normalized. A batch is
   one vectorized index per array (`EpisodeDataset.get_batch`).
 - Normalization follows pi0.5: quantiles q01/q99 per dimension map to [-1, 1]; see `Normalizer`.
-- torch is imported only by the functions that build tensors, so `collect` workers stay small.
+- Delta actions (openpi): the first `JOINTS` action dims of a chunk may be taken relative to the
+  joints at t; `to_delta` / `from_delta` are the one place that converts.
+- torch is imported only by the functions that build tensors, so processes that only record
+  demonstrations (collect.py's workers) stay small.
 """
 from __future__ import annotations
 
 import dataclasses
-import functools
 import hashlib
 import json
-import multiprocessing as mp
 import os
-import queue
 import shutil
 import tempfile
 import time
-import traceback
 import zipfile
 import zlib
-from collections import deque
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from common import UserError, atomic_path, atomic_write_text, from_dict, to_dict
+from common import UserError, atomic_path, atomic_write_text
 
-FORMAT_VERSION = 2  # of the episode files and meta.json
-SIM_MIN_VERSION = 2  # simulator data older than this predates the DART labels and the 0.55 m external camera
+FORMAT_VERSION = 3  # of the episode files and meta.json; files of any other version are refused
 FPS = 60  # control rate of the sim and of the paper's demonstrations
 META_NAME = "meta.json"
-ATTEMPTS_NAME = "attempts.jsonl"  # one line per finished collect attempt, appended as it goes
 CACHE_NAME = ".cache"  # folder beside the episodes holding the decompressed training cache
-# Fixed task order for the seeds: attempt seeds must not move if sim.TASKS ever grows or is reordered.
-SEED_TASKS = ("peg", "chip", "cap", "wipe")
-ATTEMPTS_PER_TASK = 100_000  # seed block of one task; also the upper bound on attempts per task
+JOINTS = 6  # action layout of sim.py and robot.py: 6 joint targets, then the gripper
 ARRAY_KEYS = ("images", "state", "actions", "tactile")
 SCALAR_KEYS = ("task", "instruction", "seed", "success", "env", "interrupted", "format_version")
 
@@ -71,12 +57,19 @@ def _corrupt(path: Path, why: str) -> str:
     return f"episode file '{path}' is corrupted or truncated ({why}); delete it and rerun collect to regenerate it."
 
 
+def check_format_version(version: Any, where: str | os.PathLike) -> None:
+    """Raise a UserError unless `version`, read from the meta.json or episode file `where`, is FORMAT_VERSION."""
+    if version != FORMAT_VERSION:
+        raise UserError(f"'{where}' has format version {version!r} but this code reads only version "
+                        f"{FORMAT_VERSION}; collect the demonstrations again into a new folder.")
+
+
 def episode_problem(ep: dict, keys: Sequence[str] = ARRAY_KEYS) -> str | None:
     """Describe the first thing wrong with an episode dict (arrays in `keys` + all scalars), or None."""
     missing = [k for k in (*keys, *SCALAR_KEYS) if k not in ep]
     if missing:
         return f"missing {', '.join(missing)}"
-    want_ndim = {"images": 5, "state": 2, "actions": 2, "tactile": 4}  # [T,V,C,H,W] [T,S] [T,A] [T,P,7,4]
+    want_ndim = {"images": 5, "state": 2, "actions": 2, "tactile": 4}  # [T,V,C,Hi,Wi] [T,S] [T,A] [T,F,7,4]
     lengths = set()
     for k in keys:
         a = ep[k]
@@ -88,7 +81,7 @@ def episode_problem(ep: dict, keys: Sequence[str] = ARRAY_KEYS) -> str | None:
             return f"'{k}' holds NaN or inf"
         lengths.add(a.shape[0])
     if "images" in keys and ep["images"].shape[2] != 3:
-        return f"'images' should be [T, cameras, 3, H, W], got {ep['images'].shape}"
+        return f"'images' should be [T, cameras, 3, height, width], got {ep['images'].shape}"
     if len(lengths) > 1 or 0 in lengths:
         return f"arrays have lengths {sorted(lengths)}; they must share one length >= 1"
     for k, kind in (("task", str), ("instruction", str), ("env", str), ("seed", int), ("format_version", int),
@@ -97,8 +90,8 @@ def episode_problem(ep: dict, keys: Sequence[str] = ARRAY_KEYS) -> str | None:
             return f"'{k}' should be a {kind.__name__}, got {ep[k]!r}"
     if ep["env"] not in ("sim", "real"):
         return f"'env' is {ep['env']!r}, not 'sim' or 'real'"
-    if ep["format_version"] > FORMAT_VERSION:
-        return f"format version {ep['format_version']} is newer than this code's {FORMAT_VERSION}; update the code"
+    if ep["format_version"] != FORMAT_VERSION:
+        return f"format version {ep['format_version']}, not this code's {FORMAT_VERSION}"
     return None
 
 
@@ -106,13 +99,13 @@ def make_episode(frames: dict[str, Sequence[np.ndarray]], *, task: str, instruct
                  env: str, interrupted: bool = False) -> dict:
     """The episode dict of the file format from per-step frames, for every recorder (sim and real).
 
-    frames: {"images": T x [V, C, H, W] uint8, "state": T x [S], "actions": T x [A], "tactile": T x [P, 7, 4]},
+    frames: {"images": T x [V, C, Hi, Wi] uint8, "state": T x [S], "actions": T x [A], "tactile": T x [F, 7, 4]},
     where action t is the one recorded for observation t. Stacked to [T, ...]; a malformed episode is a
     ValueError naming what is wrong (see `episode_problem`).
     """
-    ep: dict[str, Any] = {"images": np.stack(frames["images"]).astype(np.uint8, copy=False)}  # [T, V, C, H, W]
+    ep: dict[str, Any] = {"images": np.stack(frames["images"]).astype(np.uint8, copy=False)}  # [T, V, C, Hi, Wi]
     for k in ("state", "actions", "tactile"):
-        ep[k] = np.stack(frames[k]).astype(np.float32, copy=False)  # [T, S] / [T, A] / [T, P, 7, 4]
+        ep[k] = np.stack(frames[k]).astype(np.float32, copy=False)  # [T, S] / [T, A] / [T, F, 7, 4]
     ep.update(task=str(task), instruction=str(instruction), seed=int(seed), success=bool(success), env=str(env),
               interrupted=bool(interrupted), format_version=FORMAT_VERSION)
     problem = episode_problem(ep)
@@ -164,6 +157,7 @@ def load_episode(path: str | os.PathLike, keys: Sequence[str] = ARRAY_KEYS) -> d
         raise
     except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
         raise UserError(_corrupt(path, f"{type(e).__name__}: {e}")) from None
+    check_format_version(ep["format_version"], path)
     problem = episode_problem(ep, keys)
     if problem:
         raise UserError(_corrupt(path, problem))
@@ -197,10 +191,7 @@ def read_metadata(folder: str | os.PathLike, require_finished: bool = True) -> d
         raise UserError(f"'{path}' is corrupted ({e}); delete it and rerun the collect command to rewrite it.") from None
     if not isinstance(meta, dict) or not isinstance(meta.get("episodes"), list):
         raise UserError(f"'{path}' is not a foretac metadata file; point --data at a folder made by collect.")
-    if meta.get("format_version", 0) > FORMAT_VERSION:
-        raise UserError(f"'{path}' has format version {meta['format_version']}, newer than this code's "
-                        f"{FORMAT_VERSION}; update the code.")
-    _refuse_old_sim_data(meta, path)
+    check_format_version(meta.get("format_version"), path)
     if require_finished and not meta.get("finished", False):
         raise UserError(f"collection into '{folder}' did not finish; rerun the same collect command to finish it.")
     if not meta["episodes"]:
@@ -211,16 +202,6 @@ def read_metadata(folder: str | os.PathLike, require_finished: bool = True) -> d
                             f"rerun the collect command to regenerate it.")
     meta["folder"] = str(folder)
     return meta
-
-
-def _refuse_old_sim_data(meta: dict, path: Path) -> None:
-    """Simulator demonstrations from before format 2 recorded the oracle's detours as actions and saw the
-    old external camera; mixing them with, or evaluating them against, today's cell would be silently wrong."""
-    env = meta.get("env", (meta.get("settings") or {}).get("env", "sim"))
-    version = meta.get("format_version", 0)
-    if env == "sim" and version < SIM_MIN_VERSION:
-        raise UserError(f"'{path}' holds simulator demonstrations of format version {version}, collected before "
-                        f"the recorded actions and the external camera changed; collect them again into a new folder.")
 
 
 def check_metadata(meta: dict, **expected: Any) -> None:
@@ -251,9 +232,9 @@ def index_folder(folder: str | os.PathLike, env: str, fps: float, settings: dict
     if first is None:
         raise UserError(f"'{folder}' holds no successful demonstrations; record some first.")
     probe = load_episode(first)
-    H, W = probe["images"].shape[-2:]
+    h, w = probe["images"].shape[-2:]
     meta = {"format_version": FORMAT_VERSION, "fps": fps, "env": env, "settings": settings or {"env": env},
-            "finished": True, "image_size": int(H) if H == W else [int(H), int(W)], "condition": None,
+            "finished": True, "image_size": int(h) if h == w else [int(h), int(w)], "condition": None,
             "n_cams": int(probe["images"].shape[1]), "state_dim": int(probe["state"].shape[1]),
             "action_dim": int(probe["actions"].shape[1]), "tactile_shape": list(probe["tactile"].shape[1:]),
             "sim_config": None, "tasks": {}, "episodes": eps}
@@ -264,359 +245,6 @@ def index_folder(folder: str | os.PathLike, env: str, fps: float, settings: dict
 def metadata_files(meta: dict) -> list[Path]:
     """Paths of every episode listed in a metadata dict from `read_metadata`."""
     return [Path(meta["folder"]) / e["file"] for e in meta["episodes"]]
-
-
-# ---------------------------------------------------------------------------------------------
-# collect: the scripted expert records demonstrations
-# ---------------------------------------------------------------------------------------------
-def attempt_seed(seed: int, task: str, attempt: int) -> int:
-    """Sim seed of attempt `attempt` (0, 1, ...) of `task` in a collect run with base `seed`.
-
-    Seeds of `collect --seed s` lie in [s * 10**6, s * 10**6 + 4 * 10**5): one block per task, so no two
-    episodes of a dataset share a seed, and evaluation can keep clear of them (e.g. seeds >= 10**9).
-    """
-    if task not in SEED_TASKS:
-        raise UserError(f"unknown task '{task}'; the tasks are {', '.join(SEED_TASKS)} (or 'all').")
-    if seed < 0:
-        raise UserError(f"--seed must be >= 0, got {seed}.")
-    if not 0 <= attempt < ATTEMPTS_PER_TASK:
-        raise ValueError(f"attempt {attempt} outside [0, {ATTEMPTS_PER_TASK})")
-    return seed * 10 * ATTEMPTS_PER_TASK + SEED_TASKS.index(task) * ATTEMPTS_PER_TASK + attempt
-
-
-def sim_env_factory(task: str, condition: str, image_size: int, sim_config: dict | None = None) -> tuple[Any, Any]:
-    """The simulator env of `task` and its oracle expert (the default `collect` factory).
-
-    `sim_config` overrides fields of `sim.SimConfig` (e.g. {"pose_scale": 0.0}); see `sim_config_from`.
-    """
-    import sim
-
-    env = sim.Env(task, condition=condition, image_size=image_size, render=True, config=sim_config_from(sim_config))
-    return env, sim.Expert(env, "oracle")
-
-
-def sim_config_from(overrides: dict | None) -> Any:
-    """`sim.SimConfig` with `overrides` applied; a bad key or value is a UserError naming it."""
-    import sim
-
-    return from_dict(sim.SimConfig, dict(overrides or {}), prefix="sim")
-
-
-def record_attempt(env: Any, expert: Any, task: str, seed: int) -> dict:
-    """Roll the expert out once from `seed`; the episode pairs the observation at t with the expert's action
-    at t: the one applied, or its `label` where the expert records another (sim.Expert's DART detours)."""
-    obs, info = env.reset(seed=seed)
-    expert.reset()
-    instruction = str(obs["instruction"])
-    frames: dict[str, list[np.ndarray]] = {k: [] for k in ARRAY_KEYS}
-    for _ in range(env.max_steps):
-        action = np.asarray(expert.act(obs), dtype=np.float32)  # [A], executed
-        label = np.asarray(getattr(expert, "label", action), dtype=np.float32)  # [A], recorded (DART, sim.Expert)
-        # Copies: an env may hand out the same buffers every step.
-        frames["images"].append(np.array(obs["images"], dtype=np.uint8))  # [V, C, H, W]
-        frames["state"].append(np.array(obs["state"], dtype=np.float32))  # [S]
-        frames["tactile"].append(np.array(obs["tactile"], dtype=np.float32))  # [P, 7, 4]
-        frames["actions"].append(label.copy())
-        obs, _, terminated, truncated, info = env.step(action)
-        if terminated or truncated:
-            break
-    return make_episode(frames, task=task, instruction=instruction, seed=seed,
-                        success=bool(info.get("success", False)), env="sim")
-
-
-class _AttemptRunner:
-    """Runs attempts in one process, keeping the env of the current task (closed when the task changes)."""
-
-    def __init__(self, factory: Callable, condition: str, image_size: int, out: Path):
-        self.factory, self.condition, self.image_size, self.out = factory, condition, image_size, out
-        self.task, self.env, self.expert = None, None, None
-
-    def run(self, job: tuple[str, int, int]) -> dict:
-        task, attempt, seed = job
-        if task != self.task:
-            self.close()
-            self.env, self.expert = self.factory(task, self.condition, self.image_size)
-            self.task = task
-        ep = record_attempt(self.env, self.expert, task, seed)
-        name = None
-        if ep["success"]:
-            name = episode_name(task, seed)
-            save_episode(self.out / name, ep)
-        config = getattr(self.env, "config", None) or getattr(self.env, "cfg", None)
-        return {"task": task, "attempt": attempt, "seed": seed, "success": ep["success"], "file": name,
-                "steps": int(ep["state"].shape[0]),
-                "env_config": to_dict(config) if dataclasses.is_dataclass(config) else None}
-
-    def close(self) -> None:
-        if self.env is not None:
-            self.env.close()
-        self.task, self.env, self.expert = None, None, None
-
-
-def _worker_main(jobs: Any, results: Any, factory: Callable, condition: str, image_size: int, out: Path) -> None:
-    """Entry point of a collect worker process: attempts in, ("ok" | "user" | "error", payload) out."""
-    runner = _AttemptRunner(factory, condition, image_size, out)
-    try:
-        while (job := jobs.get()) is not None:
-            try:
-                results.put(("ok", runner.run(job)))
-            except UserError as e:
-                results.put(("user", str(e)))
-            except Exception:
-                results.put(("error", traceback.format_exc()))
-    except KeyboardInterrupt:
-        pass
-    finally:
-        runner.close()
-
-
-class _InlinePool:
-    """workers=1: attempts run in this process, in the order submitted."""
-
-    def __init__(self, *args: Any):
-        self.runner, self.done = _AttemptRunner(*args), deque()
-
-    def submit(self, job: tuple) -> None:
-        self.done.append(self.runner.run(job))
-
-    def get(self) -> dict:
-        return self.done.popleft()
-
-    def close(self) -> None:
-        self.runner.close()
-
-
-class _ProcessPool:
-    """N spawned worker processes, each with its own env, fed one attempt at a time."""
-
-    def __init__(self, n: int, *args: Any):
-        ctx = mp.get_context("spawn")  # no fork: a forked pybullet/torch parent is not safe to copy
-        self.jobs, self.results = ctx.Queue(), ctx.Queue()
-        self.procs = [ctx.Process(target=_worker_main, args=(self.jobs, self.results, *args), daemon=True)
-                      for _ in range(n)]
-        for p in self.procs:
-            p.start()
-
-    def submit(self, job: tuple) -> None:
-        self.jobs.put(job)
-
-    def get(self) -> dict:
-        while True:
-            try:
-                kind, payload = self.results.get(timeout=1.0)
-                break
-            except queue.Empty:
-                dead = [p.exitcode for p in self.procs if p.exitcode is not None]
-                if dead:
-                    raise UserError(f"a collect worker died (exit code {dead[0]}; -9 is usually out of memory); "
-                                    f"whole episodes are kept, rerun the same command to resume.") from None
-        if kind == "user":
-            raise UserError(payload)
-        if kind == "error":
-            raise RuntimeError(f"a collect worker failed:\n{payload}")
-        return payload
-
-    def close(self) -> None:
-        for _ in self.procs:
-            self.jobs.put(None)
-        for p in self.procs:
-            p.join(timeout=10)
-            if p.is_alive():
-                p.terminate()
-                p.join()
-
-
-def _read_meta_raw(out: Path) -> dict | None:
-    """meta.json of a folder being collected into, finished or not (None if there is none)."""
-    path = out / META_NAME
-    if not path.is_file():
-        return None
-    try:
-        meta = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise UserError(f"'{path}' is corrupted ({e}); delete it and rerun the same collect command.") from None
-    if not isinstance(meta, dict) or "settings" not in meta:
-        raise UserError(f"'{path}' was not written by collect; pass another --out.")
-    return meta
-
-
-def _read_attempt_log(path: Path) -> list[dict]:
-    """Records of attempts.jsonl; a last line cut short by a crash is ignored."""
-    if not path.is_file():
-        return []
-    records = []
-    for line in path.read_text().splitlines():
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return records
-
-
-def _append_line(path: Path, record: dict) -> None:
-    with open(path, "a") as f:
-        f.write(json.dumps(record) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers: int = 1, seed: int = 0,
-            condition: str = "normal", image_size: int = 64, progress: bool = True,
-            env_factory: Callable[[str, str, int], tuple[Any, Any]] = sim_env_factory,
-            max_attempts_factor: int = 3, sim_config: dict | None = None) -> dict:
-    """Record `episodes` successful oracle demonstrations of each task into `out` and write meta.json.
-
-    Resumable: episode files already in `out` count, failed attempts logged in attempts.jsonl are not
-    retried. At most `max_attempts_factor * episodes` attempts are made per task; a task that stays
-    short ends in a UserError after meta.json is written. `env_factory(task, condition, image_size)`
-    returns `(env, expert)`; it must be importable by name (it is sent to spawned workers).
-    `sim_config` overrides `sim.SimConfig` fields for the default factory (e.g. {"pose_scale": 0.0}).
-    Returns a summary: per task episodes / attempts / expert success rate, and the timing.
-    """
-    from tqdm import tqdm
-
-    tasks = list(dict.fromkeys(tasks))
-    if not tasks:
-        raise UserError("no task given; pass --tasks peg,chip,cap,wipe or --tasks all.")
-    for task in tasks:
-        attempt_seed(seed, task, 0)  # unknown task / bad seed -> UserError
-    if episodes < 1:
-        raise UserError(f"--episodes must be >= 1, got {episodes}.")
-    if workers < 1:
-        raise UserError(f"--workers must be >= 1, got {workers}.")
-    if image_size < 8:
-        raise UserError(f"--image-size must be >= 8, got {image_size}.")
-    sim_changed: dict = {}
-    if env_factory is sim_env_factory:
-        import sim
-
-        if condition not in sim.CONDITIONS:
-            raise UserError(f"unknown condition '{condition}'; the conditions are {', '.join(sim.CONDITIONS)}.")
-        if sim_config:  # a bad key fails here, before any folder is made
-            sc, default = to_dict(sim_config_from(sim_config)), to_dict(sim.SimConfig())
-            # recorded: only the fields that differ from the defaults, as JSON reads them back
-            sim_changed = json.loads(json.dumps({k: v for k, v in sorted(sc.items()) if v != default[k]}))
-            env_factory = functools.partial(sim_env_factory, sim_config=dict(sim_config))
-    elif sim_config:
-        raise UserError("sim_config only applies to the simulator; pass it without a custom env_factory.")
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out '{out}' is a file; pass a folder.")
-    out.mkdir(parents=True, exist_ok=True)
-    cap = max_attempts_factor * episodes
-    if cap > ATTEMPTS_PER_TASK:
-        raise UserError(f"--episodes {episodes} is too many; at most {ATTEMPTS_PER_TASK // max_attempts_factor} a task.")
-    # meta.json is written first with finished=false, so a resumed run cannot mix settings either.
-    settings = {"env": "sim", "seed": seed, "condition": condition, "image_size": image_size, "expert": "oracle"}
-    if sim_changed:  # only when some field differs, so folders collected with the defaults keep their settings
-        settings["sim"] = sim_changed
-    old = _read_meta_raw(out)
-    if old is not None:
-        _refuse_old_sim_data(old, out / META_NAME)
-        have = old.get("settings", {})
-        for k in sorted(set(settings) | set(have)):
-            if have.get(k) != settings.get(k):
-                raise UserError(f"'{out}' already holds demonstrations collected with {k}={have.get(k)!r} (you asked "
-                                f"for {settings.get(k)!r}); pass another --out, or the same arguments to resume.")
-    else:
-        write_metadata(out, {"format_version": FORMAT_VERSION, "settings": settings, "finished": False, "episodes": []})
-
-    # Where each task stands: attempts with a whole file, attempts logged as failures.
-    log_path = out / ATTEMPTS_NAME
-    log = {(r["task"], r["attempt"]): r for r in _read_attempt_log(log_path)
-           if r.get("task") in SEED_TASKS and r.get("seed") == attempt_seed(seed, r["task"], r["attempt"])}
-    present = set(os.listdir(out))
-    succeeded = {t: [j for j in range(cap) if episode_name(t, attempt_seed(seed, t, j)) in present] for t in tasks}
-    failed = {t: {j for (lt, j), r in log.items() if lt == t and not r["success"] and j < cap} for t in tasks}
-    next_j = {t: 0 for t in tasks}
-    inflight = {t: 0 for t in tasks}
-
-    def next_job() -> tuple[str, int, int] | None:
-        # Hand out attempts in order of j, never more than the episodes still missing (see module docstring).
-        for t in tasks:
-            while len(succeeded[t]) + inflight[t] < episodes and next_j[t] < cap:
-                j = next_j[t]
-                next_j[t] += 1
-                if j in failed[t] or j in succeeded[t]:
-                    continue
-                inflight[t] += 1
-                return t, j, attempt_seed(seed, t, j)
-        return None
-
-    start_have = sum(min(len(v), episodes) for v in succeeded.values())
-    bar = tqdm(total=episodes * len(tasks), initial=start_have, unit="ep", desc="collect", disable=not progress,
-               dynamic_ncols=True)
-    n_run = n_ok = 0
-    env_config = old.get("sim_config") if old else None
-    t0 = time.perf_counter()
-    args = (env_factory, condition, image_size, out)
-    pool: _InlinePool | _ProcessPool | None = None  # started at the first attempt: a finished run starts nothing
-    try:
-        pending = 0
-        while True:
-            while pending < workers and (job := next_job()) is not None:
-                pool = pool or (_InlinePool(*args) if workers == 1 else _ProcessPool(workers, *args))
-                pool.submit(job)
-                pending += 1
-            if pending == 0:
-                break
-            r = pool.get()
-            pending -= 1
-            t = r["task"]
-            inflight[t] -= 1
-            cfg = r.pop("env_config", None)
-            env_config = env_config or cfg
-            _append_line(log_path, r)
-            log[(t, r["attempt"])] = r
-            (succeeded[t].append if r["success"] else failed[t].add)(r["attempt"])
-            n_run, n_ok = n_run + 1, n_ok + int(r["success"])
-            bar.update(int(r["success"]))
-            bar.set_postfix(expert=f"{n_ok / n_run:.0%}", attempts=n_run)
-    finally:
-        if pool is not None:
-            pool.close()
-        bar.close()
-    seconds = time.perf_counter() - t0
-
-    # meta.json: tasks collected before under the same settings but not asked for now are kept.
-    kept_old = [e for e in (old or {}).get("episodes", []) if e["task"] not in tasks]
-    new = []
-    for t in tasks:
-        for j in sorted(succeeded[t])[:episodes]:
-            s = attempt_seed(seed, t, j)
-            steps = log.get((t, j), {}).get("steps")
-            if steps is None:  # file from a run whose log was lost
-                steps = int(load_episode(out / episode_name(t, s), keys=("state",))["state"].shape[0])
-            new.append({"file": episode_name(t, s), "task": t, "seed": s, "attempt": j, "steps": steps})
-    per_task = dict((old or {}).get("tasks", {}))
-    for t in tasks:
-        tried = sorted(set(succeeded[t]) | failed[t])
-        per_task[t] = {"target": episodes, "episodes": min(len(succeeded[t]), episodes), "attempts": len(tried),
-                       "failed_seeds": sorted(attempt_seed(seed, t, j) for j in failed[t])}
-    probe = load_episode(out / new[0]["file"], keys=("images", "state", "actions", "tactile")) if new else None
-    meta = {
-        "format_version": FORMAT_VERSION, "fps": FPS, "env": "sim", "settings": settings, "finished": True,
-        "image_size": image_size, "condition": condition,
-        "n_cams": int(probe["images"].shape[1]) if probe else None,
-        "state_dim": int(probe["state"].shape[1]) if probe else None,
-        "action_dim": int(probe["actions"].shape[1]) if probe else None,
-        "tactile_shape": list(probe["tactile"].shape[1:]) if probe else None,
-        "sim_config": env_config, "tasks": per_task,
-        "episodes": sorted(kept_old + new, key=lambda e: (e["task"], e["seed"])),
-    }
-    write_metadata(out, meta)
-    summary = {"out": str(out), "seconds": seconds, "attempts_run": n_run, "successes_run": n_ok,
-               "episodes_per_s": n_ok / seconds if seconds > 0 else 0.0,
-               "tasks": {t: {"episodes": per_task[t]["episodes"], "attempts": per_task[t]["attempts"],
-                             "success_rate": (len(succeeded[t]) / max(1, len(succeeded[t]) + len(failed[t])))}
-                         for t in tasks}}
-    short = [t for t in tasks if per_task[t]["episodes"] < episodes]
-    if short:
-        t = short[0]
-        raise UserError(f"the oracle expert succeeded in only {per_task[t]['episodes']} of {per_task[t]['attempts']} "
-                        f"attempts on task '{t}' (cap {cap}); the episodes so far are kept in '{out}', "
-                        f"check the simulator or ask for fewer --episodes.")
-    return summary
 
 
 # ---------------------------------------------------------------------------------------------
@@ -722,19 +350,35 @@ class Normalizer:
         return cls(**vals, clip=float(d.get("clip", 1.5)), min_range=float(d.get("min_range", 1e-6)))
 
 
+def to_delta(chunk: Any, state: Any, dims: int) -> Any:
+    """Action chunks [..., H, A] with the first `dims` dims taken relative to the state at t [..., S].
+
+    numpy arrays or torch tensors (both of one kind); returns a new array, the inputs are not modified.
+    """
+    out = chunk.clone() if hasattr(chunk, "clone") else chunk.copy()
+    out[..., :dims] -= state[..., None, :dims]
+    return out
+
+
+def from_delta(chunk: Any, state: Any, dims: int) -> Any:
+    """Inverse of `to_delta`: the state at t [..., S] added back to the first `dims` dims of [..., H, A]."""
+    out = chunk.clone() if hasattr(chunk, "clone") else chunk.copy()
+    out[..., :dims] += state[..., None, :dims]
+    return out
+
+
 def delta_chunk_stats(files: Sequence[str | os.PathLike], horizon: int, delta_dims: int, **kw: Any) -> Normalizer:
     """Normalizer for delta actions: state statistics as usual, action statistics over every chunk
-    a_{t..t+L-1} with the first `delta_dims` dims taken relative to the state at t."""
+    a_{t..t+H-1} with the first `delta_dims` dims taken relative to the state at t (`to_delta`)."""
     eps = [load_episode(f, keys=("state", "actions")) for f in files]
     if not eps:
         raise UserError("no training episodes to compute normalization statistics from; collect some first.")
     chunks = []
     for e in eps:
         T = len(e["state"])
-        _, _, act, _ = window_indices(T, np.arange(T), 1, (0,), horizon)  # act [T, L]
-        a = e["actions"][act].copy()  # [T, L, A]
-        a[..., :delta_dims] -= e["state"][:, None, :delta_dims]
-        chunks.append(a.reshape(-1, a.shape[-1]))
+        _, _, act, _ = window_indices(T, np.arange(T), 1, (0,), horizon)  # act [T, H]
+        a = to_delta(e["actions"][act], e["state"], delta_dims)  # [T, H, A]
+        chunks.append(a.reshape(-1, a.shape[-1]))  # [T * H, A]
     return Normalizer.fit(np.concatenate([e["state"] for e in eps]), np.concatenate(chunks), **kw)
 
 
@@ -778,17 +422,17 @@ def window_indices(T: Any, t: Any, history: int = 10, offsets: Sequence[int] = (
 
     For t of shape [B] (or a scalar, then the leading axis is dropped):
       hist   [B, K]  t-K+1 ... t; steps before the episode start repeat frame 0
-      future [B, F]  t + offsets, clamped to the last frame T-1
-      act    [B, L]  t ... t+L-1, past the end repeating the last action T-1
-      mask   [B, L]  True where t+i < T (a real action, not padding)
+      future [B, O]  t + offsets, clamped to the last frame T-1
+      act    [B, H]  t ... t+H-1, past the end repeating the last action T-1
+      mask   [B, H]  True where t+i < T (a real action, not padding)
     """
     t = np.asarray(t, dtype=np.int64)[..., None]  # [B, 1]
     T = np.asarray(T, dtype=np.int64)[..., None]  # [B, 1]
     hist = np.maximum(t + np.arange(-history + 1, 1), 0)  # [B, K]
-    future = np.minimum(t + np.asarray(offsets, dtype=np.int64), T - 1)  # [B, F]
-    steps = t + np.arange(horizon)  # [B, L]
-    mask = steps < T  # [B, L]
-    act = np.minimum(steps, T - 1)  # [B, L]
+    future = np.minimum(t + np.asarray(offsets, dtype=np.int64), T - 1)  # [B, O]
+    steps = t + np.arange(horizon)  # [B, H]
+    mask = steps < T  # [B, H]
+    act = np.minimum(steps, T - 1)  # [B, H]
     return hist, future, act, mask
 
 
@@ -813,8 +457,8 @@ def _cache_key(files: Sequence[Path]) -> str:
 def build_cache(files: Sequence[Path], cache_dir: Path) -> Path:
     """Decompress `files` once into `cache_dir/<key>/` (atomic: built in a temporary folder, then renamed).
 
-    Layout: images.u8 (raw uint8 rows [N, V, C, H, W]), state.npy [N, S], actions.npy [N, A],
-    tactile.npy [N, P, 7, 4] (raw, not normalized) and manifest.json (files, episode lengths, tasks,
+    Layout: images.u8 (raw uint8 rows [N, V, C, Hi, Wi]), state.npy [N, S], actions.npy [N, A],
+    tactile.npy [N, F, 7, 4] (raw, not normalized) and manifest.json (files, episode lengths, tasks,
     instructions, image shape). Caches of file sets that changed since are deleted.
     """
     files = [Path(f) for f in files]
@@ -834,7 +478,7 @@ def build_cache(files: Sequence[Path], cache_dir: Path) -> Path:
         with open(tmp / "images.u8", "wb") as fimg:
             for f in files:
                 ep = load_episode(f)
-                shape = list(ep["images"].shape[1:])  # [V, C, H, W]
+                shape = list(ep["images"].shape[1:])  # [V, C, Hi, Wi]
                 if manifest["image_shape"] is None:
                     manifest["image_shape"] = shape
                     dims = [ep[k].shape[1:] for k in small]
@@ -887,7 +531,7 @@ class EpisodeDataset:
 
         images t        state t (norm.)     tactile t-K+1 .. t     future tactile t+5 .. t+20
                                             (before 0: frame 0)    (past the end: last frame)
-        actions t .. t+L-1 (normalized; past the end: last action repeated, actions_mask False)
+        actions t .. t+H-1 (normalized; past the end: last action repeated, actions_mask False)
 
     `get_batch(indices)` gathers a whole batch with one index per array and is what training should
     call; `__getitem__` + `collate` give the same batch one item at a time.
@@ -897,8 +541,8 @@ class EpisodeDataset:
                  history: int = 10, offsets: Sequence[int] = (5, 10, 15, 20), cache_dir: str | os.PathLike | None = None,
                  delta_dims: int = 0):
         """`delta_dims` > 0: the first `delta_dims` action dims of every chunk are made relative to the
-        state at t (openpi's delta actions for joints) before normalization; `normalizer` must then
-        hold statistics of such chunks (`delta_chunk_stats`)."""
+        state at t (openpi's delta actions for joints, `to_delta`) before normalization; `normalizer`
+        must then hold statistics of such chunks (`delta_chunk_stats`)."""
         self._fd, self._fd_pid = None, None  # image cache file, opened lazily by each process
         self.delta_dims = int(delta_dims)
         files = [Path(f) for f in files]
@@ -909,10 +553,10 @@ class EpisodeDataset:
         self.cache = build_cache(files, cache_root)
         m = json.loads((self.cache / "manifest.json").read_text())
         self.files = files
-        self.lengths = np.asarray(m["lengths"], dtype=np.int64)  # [E]
-        self.starts = np.concatenate([[0], np.cumsum(self.lengths)[:-1]]).astype(np.int64)  # [E]
+        self.lengths = np.asarray(m["lengths"], dtype=np.int64)  # one per episode file
+        self.starts = np.concatenate([[0], np.cumsum(self.lengths)[:-1]]).astype(np.int64)  # first row of each
         self.tasks, self.instructions = m["tasks"], m["instructions"]
-        self.image_shape = tuple(m["image_shape"])  # (V, C, H, W)
+        self.image_shape = tuple(m["image_shape"])  # (V, C, Hi, Wi)
         self._row_bytes = int(np.prod(self.image_shape))
         state = np.load(self.cache / "state.npy")  # [N, S]
         actions = np.load(self.cache / "actions.npy")  # [N, A]
@@ -926,7 +570,7 @@ class EpisodeDataset:
             self.actions = None  # normalized per chunk in _chunk
         else:
             self.actions = normalizer.normalize_actions(actions).astype(np.float32)  # [N, A]
-        self.tactile = np.load(self.cache / "tactile.npy")  # [N, P, 7, 4]
+        self.tactile = np.load(self.cache / "tactile.npy")  # [N, F, 7, 4]
 
     def __len__(self) -> int:
         return int(self.lengths.sum())
@@ -941,10 +585,10 @@ class EpisodeDataset:
         return ep, rows - self.starts[ep]
 
     def _images(self, rows: np.ndarray) -> np.ndarray:
-        """Image rows [B] -> uint8 [B, V, C, H, W], read with preadv (positioned, safe after fork)."""
+        """Image rows [B] -> uint8 [B, V, C, Hi, Wi], read with preadv (positioned, safe after fork)."""
         if self._fd is None or self._fd_pid != os.getpid():
             self._fd, self._fd_pid = os.open(self.cache / "images.u8", os.O_RDONLY), os.getpid()
-        out = np.empty((len(rows), *self.image_shape), dtype=np.uint8)  # [B, V, C, H, W]
+        out = np.empty((len(rows), *self.image_shape), dtype=np.uint8)  # [B, V, C, Hi, Wi]
         flat = out.reshape(len(rows), self._row_bytes)
         for i, r in enumerate(rows.tolist()):
             n = os.preadv(self._fd, [flat[i]], r * self._row_bytes)
@@ -963,14 +607,14 @@ class EpisodeDataset:
         start = self.starts[ep][:, None]  # [B, 1]
         hist, future, act, mask = window_indices(self.lengths[ep], t, self.history, self.offsets, self.horizon)
         return {
-            "images": torch.from_numpy(self._images(rows)),  # [B, V, C, H, W] uint8
+            "images": torch.from_numpy(self._images(rows)),  # [B, V, C, Hi, Wi] uint8
             "instruction": [self.instructions[e] for e in ep.tolist()],
             "task": [self.tasks[e] for e in ep.tolist()],
             "state": torch.from_numpy(self.state[rows]),  # [B, S]
-            "tactile": torch.from_numpy(self.tactile[start + hist]),  # [B, K, P, 7, 4]
-            "tactile_future": torch.from_numpy(self.tactile[start + future]),  # [B, F, P, 7, 4]
-            "actions": torch.from_numpy(self._chunk(start + act, rows)),  # [B, L, A]
-            "actions_mask": torch.from_numpy(mask),  # [B, L] bool
+            "tactile": torch.from_numpy(self.tactile[start + hist]),  # [B, K, F, 7, 4]
+            "tactile_future": torch.from_numpy(self.tactile[start + future]),  # [B, O, F, 7, 4]
+            "actions": torch.from_numpy(self._chunk(start + act, rows)),  # [B, H, A]
+            "actions_mask": torch.from_numpy(mask),  # [B, H] bool
         }
 
     def __getitem__(self, i: int) -> dict:
@@ -983,22 +627,21 @@ class EpisodeDataset:
         s = int(self.starts[e])
         hist, future, act, mask = window_indices(int(self.lengths[e]), t, self.history, self.offsets, self.horizon)
         return {
-            "images": torch.from_numpy(self._images(np.array([i]))[0]),  # [V, C, H, W]
+            "images": torch.from_numpy(self._images(np.array([i]))[0]),  # [V, C, Hi, Wi]
             "instruction": self.instructions[e],
             "task": self.tasks[e],
             "state": torch.from_numpy(self.state[i].copy()),  # [S]
-            "tactile": torch.from_numpy(self.tactile[s + hist]),  # [K, P, 7, 4]
-            "tactile_future": torch.from_numpy(self.tactile[s + future]),  # [F, P, 7, 4]
-            "actions": torch.from_numpy(self._chunk((s + act)[None], np.array([i]))[0]),  # [L, A]
-            "actions_mask": torch.from_numpy(mask),  # [L]
+            "tactile": torch.from_numpy(self.tactile[s + hist]),  # [K, F, 7, 4]
+            "tactile_future": torch.from_numpy(self.tactile[s + future]),  # [O, F, 7, 4]
+            "actions": torch.from_numpy(self._chunk((s + act)[None], np.array([i]))[0]),  # [H, A]
+            "actions_mask": torch.from_numpy(mask),  # [H]
         }
 
     def _chunk(self, act_rows: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        """Normalized action chunks [B, L, A] for global action rows [B, L] of samples at rows [B]."""
+        """Normalized action chunks [B, H, A] for global action rows [B, H] of samples at rows [B]."""
         if not self.delta_dims:
             return self.actions[act_rows]
-        a = self._raw_actions[act_rows].copy()  # [B, L, A]
-        a[..., :self.delta_dims] -= self._raw_state[rows, None, :self.delta_dims]
+        a = to_delta(self._raw_actions[act_rows], self._raw_state[rows], self.delta_dims)  # [B, H, A]
         return self.normalizer.normalize_actions(a).astype(np.float32)
 
     def close(self) -> None:

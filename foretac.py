@@ -1,12 +1,13 @@
 """ForeTac-VLA: a tactile-vision-language-action policy with bidirectional cross-attention and
 multi-step tactile forecasting (paper: ../shared/paper/foretac-vla.tex, Sec. III, Fig. 1).
 
-The blocks come first, the whole model (`ForeTacVLA`) last, in the order of Fig. 1:
+The blocks come first, the whole model (`ForeTacVLA`) after them, in the order of Fig. 1; LoRA and
+checkpoint input/output close the file. The configuration is in config.py (`ModelConfig`).
 
     images (ext, wrist) ─> VisionEncoder ─┐
     instruction ─> Tokenizer ─> embed     ├─> VLBackbone ─> z_VL           (Eq. 1)
     state ─> one token per dim ───────────┘
-    tactile [K=10, 2, 7, 4] ─> TactileEncoder ─> z_Tac
+    tactile [K, F, 7, 4] ─> TactileEncoder ─> z_Tac
     z_VL, z_Tac ─> BidirectionalFusion ─> z_VL,r  z_Tac,r                  (Eqs. 3-4)
     [z_Tac,r; z_VL,r] ─> TactileForecaster ─> ΔT̂ at +5/+10/+15/+20,
                           T̂ = T_t + ΔT̂                                     (Eqs. 5-7)
@@ -37,262 +38,45 @@ Design choices and deviations from the paper (each repeated where it is implemen
 - LoRA adapters subclass `nn.Linear`, so base weights keep their names and a checkpoint without
   adapters loads into a model with them.
 - With `delta_actions` (default) the six joint targets of a chunk are predicted relative to the current
-  joints (openpi's delta actions; the paper does not say); data.py and pipeline.Policy convert.
+  joints (openpi's delta actions; the paper does not say); `data.to_delta` and `data.from_delta` convert (`evaluate.Policy` adds the joints back).
 
-Tensor axis glossary (used in the shape comments):
-    B  batch                     V  camera views (2: external, wrist)
-    Hi, Wi  image height, width  P  patches per view
-    L  token sequence length     D  model width           E  action-expert width
-    K  tactile history (10)      F  fingers / pads (2: left, right); a pad is 7 rows × 4 columns
-    O  forecast offsets (4: +5, +10, +15, +20)
-    H  action chunk horizon (20) A  action dim (7)        S  state dim (7)
+Tensor axis glossary; the shape comments of every file of the project use these letters:
+    B       batch                          T   time steps of an episode
+    N       rows of a dataset              V   camera views (2: external, wrist)
+    C       colour channels (3)            Hi, Wi  image height, width
+    P       patches (image tokens) per view, each p × p pixels
+    L       token sequence length; named kinds: Lt instruction, Lc tactile tokens, Lk attention keys,
+            Lp the whole prefix
+    D       model width                    E   action-expert width
+    K       tactile history (10)           F   fingers / pads (2: left, right); a pad is 7 rows × 4 columns
+    O       forecast offsets (4: +5, +10, +15, +20)
+    H       action chunk horizon (20)      A   action dim (7)          S   state dim (7)
+So a recorded episode's tactile is [T, F, 7, 4], a model's tactile input [B, K, F, 7, 4], a future
+window [B, O, F, 7, 4] and an action chunk [B, H, A]. In formulas T_t, T̂ and ΔT̂ are the paper's
+tactile states (Eqs. 5-7), not the time axis.
 """
 from __future__ import annotations
 
 import math
 import re
 import zlib
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Sequence
+from typing import Sequence
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from common import UserError, atomic_path, from_dict, load_yaml, parse_override, to_dict
+from common import UserError, atomic_path, from_dict, to_dict
+from config import Config, ModelConfig
 
-VARIANTS = ("foretac", "vla", "film", "gate", "concat", "cross", "cross_forecast")
 TACTILE_SHAPE = (2, 7, 4)  # F pads × 7 rows (along the finger) × 4 columns (across it), TSF-85
-CHECKPOINT_FORMAT = 1
-
-
-# =============================================================================================
-# Configuration
-# =============================================================================================
-@dataclass
-class ModelConfig:
-    """Everything that decides the network's structure and its loss.
-
-    variant: which model of the paper's Tables I/II is built (same code path for all):
-        foretac         bidirectional cross-attention + forecasting (the paper's model)
-        vla             no tactile input at all (the fine-tuned VLA baseline)
-        film            tactile features modulate z_VL by FiLM (TacFiLM-style baseline)
-        gate            tactile tokens appended to the prefix, scaled by a contact-aware gate (TacVLA-style)
-        concat          tactile tokens appended to the prefix (Table II, row 2)
-        cross           z_VL attends to z_Tac only, no forecasting (Table II, row 3)
-        cross_forecast  z_VL attends to z_Tac + forecasting (Table II, row 4)
-    """
-
-    variant: Literal["foretac", "vla", "film", "gate", "concat", "cross", "cross_forecast"] = "foretac"
-    # --- observation layout ---
-    image_size: int = 64  # square RGB images, uint8
-    n_cams: int = 2  # external + wrist (paper Sec. IV-A)
-    state_dim: int = 7  # 6 joint positions + gripper opening
-    action_dim: int = 7  # 6 joint-position targets + gripper command
-    # --- backbone (stand-in for π0.5's SigLIP + PaliGemma) ---
-    width: int = 128  # D, the width of every prefix token
-    n_heads: int = 4
-    patch_size: int = 16  # 64/16 -> 4×4 = 16 tokens per view
-    vision_stem: Literal["conv", "patch"] = "conv"  # how a patch becomes a token: "patch" embeds its pixels
-    #   linearly (ViT); "conv" runs stride-2 3×3 convolutions first, one per `stem_channels` entry
-    #   (Xiao et al. 2021, "Early convolutions help transformers see better"). Deviation: SigLIP uses linear patches, but it is
-    #   pretrained; trained from scratch on ~100 demonstrations the conv stem localizes objects better.
-    stem_channels: tuple[int, ...] = (8, 16, 32)  # output channels of the conv stem's stride-2 3×3
-    #   convolutions, one entry per convolution (each halves the resolution). (16, 32, 64), the stem
-    #   before this key existed, costs 20-25 ms of a ~150 ms training step on 2 CPU cores, this one 11 ms;
-    #   on the demo setting they scored 5/40 and 4/40 (README).
-    image_shift: int = 2  # training augmentation: each view is translated by up to ± this many pixels
-    #   (replicate padding, as in DrQ / Diffusion Policy's random crop); 0 turns it off
-    vit_layers: int = 2  # per-view ViT blocks
-    vl_layers: int = 2  # blocks over [z_vis; z_lan+pro] (Eq. 1)
-    vocab_size: int = 1024  # hashed word buckets; 0 is padding
-    max_text_tokens: int = 12
-    state_bins: int = 256  # π0.5 discretizes the normalized state into 256 bins over [-1, 1]
-    state_encoding: Literal["linear", "bins", "bins+linear"] = "linear"  # how state token i is made:
-    #   "bins" = π0.5 (Eq. 1): the embedding of s_i's bin; "linear" = s_i·w_i + b_i, a learned direction
-    #   per state dim (π0 feeds the state continuously); "bins+linear" = their sum. Deviation: with ~100
-    #   demonstrations most of the 256 bins per dim are seen a handful of times and neighbouring bins share
-    #   nothing, so a joint that drifts one bin off the demonstrations meets an untrained embedding and the
-    #   policy jumps; the linear token interpolates between the joint values it saw.
-    mlp_ratio: int = 4
-    # --- tactile (Sec. III-A) ---
-    tactile_history: int = 10  # K
-    tactile_tokens: int = 4  # tokens the tactile MLP emits
-    tactile_hidden: int = 256
-    # --- forecaster (Sec. III-C) ---
-    forecast_offsets: tuple[int, ...] = (5, 10, 15, 20)  # O, in control steps at 60 Hz
-    forecaster_layers: int = 2
-    forecast_loss_weight: float = 1.0  # weight of the ΔT MSE against the flow-matching MSE
-    curriculum_switch: float = 0.75  # fraction of training that uses ground-truth future tokens (Sec. III-D)
-    # --- action expert (flow matching) ---
-    horizon: int = 20  # H, action chunk length at 60 Hz (1/3 s)
-    expert_width: int = 128  # E
-    expert_layers: int = 2
-    flow_steps: int = 10  # Euler steps at inference
-    delta_actions: bool = True  # predict joint targets relative to the current joints (openpi's delta
-    #   actions; the gripper stays absolute). The paper does not say; on our first measured run (README)
-    #   foretac reached 7/80 with delta actions against 1/80 with absolute targets.
-    # --- LoRA (Sec. III-D); 0 means full fine-tuning ---
-    lora_rank: int = 0
-    lora_alpha: float = 16.0
-
-    def __post_init__(self) -> None:
-        bad = []
-        if self.image_size % self.patch_size:
-            bad.append(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
-        if self.vision_stem not in ("conv", "patch"):
-            bad.append(f"vision_stem {self.vision_stem!r} must be 'conv' or 'patch'")
-        if self.state_encoding not in ("linear", "bins", "bins+linear"):
-            bad.append(f"state_encoding {self.state_encoding!r} must be 'linear', 'bins' or 'bins+linear'")
-        if self.vision_stem == "conv":
-            n = len(self.stem_channels)
-            if n < 1 or any(int(c) < 1 for c in self.stem_channels):
-                bad.append(f"stem_channels {list(self.stem_channels)} must be one or more positive channel counts")
-            elif self.patch_size % 2 ** n:
-                bad.append(f"vision_stem 'conv' with {n} stride-2 convolutions (stem_channels) needs a patch_size "
-                           f"that is a multiple of {2 ** n}, got {self.patch_size}")
-        if not 0 <= self.image_shift < self.image_size // 2:
-            bad.append(f"image_shift {self.image_shift} must lie in [0, image_size/2)")
-        if self.width % self.n_heads or self.expert_width % self.n_heads:
-            bad.append(f"width {self.width} and expert_width {self.expert_width} must be multiples of n_heads {self.n_heads}")
-        if not 0.0 <= self.curriculum_switch <= 1.0:
-            bad.append(f"curriculum_switch {self.curriculum_switch} must lie in [0, 1]")
-        if self.tactile_history < 1 or self.horizon < 1 or self.flow_steps < 1:
-            bad.append("tactile_history, horizon and flow_steps must be at least 1")
-        if not self.forecast_offsets or any(o < 1 for o in self.forecast_offsets):
-            bad.append(f"forecast_offsets {self.forecast_offsets} must be positive step offsets")
-        if self.lora_rank < 0:
-            bad.append(f"lora_rank {self.lora_rank} must be >= 0")
-        if bad:
-            raise ValueError("; ".join(bad))
-
-    # Which pieces a variant has; one place, read by the model and the tests.
-    @property
-    def uses_tactile(self) -> bool:
-        return self.variant != "vla"
-
-    @property
-    def uses_forecast(self) -> bool:
-        return self.variant in ("foretac", "cross_forecast")
-
-
-@dataclass
-class TrainConfig:
-    """Optimization. AdamW, linear warmup then cosine decay to `min_lr_ratio`·lr, gradient clipping."""
-
-    steps: int = 3000
-    batch_size: int = 32
-    lr: float = 3e-4
-    min_lr_ratio: float = 0.1
-    weight_decay: float = 0.01
-    warmup_steps: int = 200  # capped at steps // 10 so that short runs are not all warmup
-    grad_clip: float = 1.0
-    seed: int = 0
-    val_fraction: float = 0.1  # episodes held out for validation loss and forecast MAE
-    log_every: int = 20
-    val_every: int = 500
-    ckpt_every: int = 500
-    val_batches: int = 8
-    init: str | None = None  # checkpoint to initialize from (e.g. a trained `vla`), LoRA applies on top
-
-    def __post_init__(self) -> None:
-        if self.steps < 1 or self.batch_size < 1:
-            raise ValueError(f"steps ({self.steps}) and batch_size ({self.batch_size}) must be at least 1")
-        if not 0.0 <= self.val_fraction < 1.0:
-            raise ValueError(f"val_fraction {self.val_fraction} must lie in [0, 1)")
-
-
-@dataclass
-class EvalConfig:
-    """Closed-loop evaluation in the simulator."""
-
-    replan: int = 10  # query the policy every `replan` steps and execute its chunk in between
-    trials: int = 20
-    seed: int = 1_000_000_000  # evaluation seeds start here; `collect` seeds (seed·10⁶ + …) stay below it for --seed < 1000
-
-    def __post_init__(self) -> None:
-        if self.replan < 1:
-            raise ValueError(f"replan {self.replan} must be at least 1")
-
-
-@dataclass
-class Config:
-    """The whole configuration; YAML sections `model`, `train`, `eval` and the top-level `device`."""
-
-    model: ModelConfig = field(default_factory=ModelConfig)
-    train: TrainConfig = field(default_factory=TrainConfig)
-    eval: EvalConfig = field(default_factory=EvalConfig)
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-
-    def __post_init__(self) -> None:
-        if self.eval.replan > self.model.horizon:
-            raise ValueError(f"eval.replan {self.eval.replan} exceeds model.horizon {self.model.horizon}: "
-                             f"the policy would run out of its chunk between queries")
-
-
-def load_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -> Config:
-    """Read a YAML config (defaults when `path` is None) and apply "section.key=value" overrides.
-
-    An unknown key or a value of the wrong type raises `UserError` naming the key.
-    """
-    d = load_yaml(path) if path is not None else {}
-    for ov in overrides:
-        keys, value = parse_override(ov)
-        node = d
-        for k in keys[:-1]:
-            node = node.setdefault(k, {})
-            if not isinstance(node, dict):
-                raise UserError(f"override '{ov}' descends into '{k}', which is not a section.")
-        node[keys[-1]] = value
-    return from_dict(Config, d)
-
-
-def resolve_device(name: str) -> torch.device:
-    """'auto' -> cuda when present, else cpu; 'cuda' without a GPU is a user error."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise UserError("device 'cuda' was asked for but no CUDA GPU is available; use --device cpu or auto.")
-    return torch.device(name)
+CHECKPOINT_FORMAT = 2  # the layout `save_checkpoint` writes; `read_checkpoint` refuses any other
 
 
 # =============================================================================================
 # Small building blocks
 # =============================================================================================
-class LoRALinear(nn.Linear):
-    """nn.Linear with a low-rank adapter: y = W x + b + (α/r)·B A x, with B zero-initialized.
-
-    The base weight keeps the name `weight`, so a checkpoint without adapters loads unchanged, and
-    at initialization the output equals the base layer's (B = 0).
-    """
-
-    def __init__(self, in_features: int, out_features: int, bias: bool = True, rank: int = 8, alpha: float = 16.0):
-        super().__init__(in_features, out_features, bias=bias)
-        self.rank, self.scale = rank, alpha / rank
-        self.lora_A = nn.Parameter(torch.randn(rank, in_features) / math.sqrt(in_features))
-        self.lora_B = nn.Parameter(torch.zeros(out_features, rank))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return super().forward(x) + self.scale * F.linear(F.linear(x, self.lora_A), self.lora_B)
-
-
-def apply_lora(module: nn.Module, rank: int, alpha: float) -> None:
-    """Swap every nn.Linear below `module` for a LoRALinear and freeze the base weights (in place)."""
-    for name, child in list(module.named_children()):
-        if isinstance(child, nn.Linear) and not isinstance(child, LoRALinear):
-            lora = LoRALinear(child.in_features, child.out_features, child.bias is not None, rank, alpha)
-            lora.to(child.weight.device)
-            lora.weight.data.copy_(child.weight.data)
-            if child.bias is not None:
-                lora.bias.data.copy_(child.bias.data)
-            setattr(module, name, lora)
-        else:
-            apply_lora(child, rank, alpha)
-    for name, p in module.named_parameters():
-        p.requires_grad = "lora_" in name
-
-
 class Attention(nn.Module):
     """Multi-head attention; self-attention when `ctx` is None, cross-attention otherwise.
 
@@ -370,13 +154,13 @@ class Tokenizer:
         self.vocab_size, self.max_tokens = vocab_size, max_tokens
 
     def __call__(self, texts: Sequence[str], device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
-        ids = torch.zeros(len(texts), self.max_tokens, dtype=torch.long)  # [B, L]
+        ids = torch.zeros(len(texts), self.max_tokens, dtype=torch.long)  # [B, Lt]
         for i, text in enumerate(texts):
             words = re.findall(r"[a-z0-9]+", str(text).lower())[: self.max_tokens]
             for j, w in enumerate(words):
                 ids[i, j] = 1 + zlib.crc32(w.encode()) % (self.vocab_size - 1)
         ids = ids.to(device)
-        return ids, ids != 0  # ids [B, L], mask [B, L]
+        return ids, ids != 0  # ids [B, Lt], mask [B, Lt]
 
 
 class VisionEncoder(nn.Module):
@@ -419,17 +203,17 @@ class VisionEncoder(nn.Module):
 def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | None = None) -> torch.Tensor:
     """Translate every view of every sample by an integer offset in [-pad, pad]², repeating edge pixels.
 
-    images uint8 [B, V, C, H, W] -> uint8 [B, V, C, H, W] (pixel values are moved, never blended).
+    images uint8 [B, V, C, Hi, Wi] -> uint8 [B, V, C, Hi, Wi] (pixel values are moved, never blended).
     Training-only augmentation; clamped indices are replicate padding without the padded copy.
     """
-    B, V, C, H, W = images.shape
+    B, V, C, Hi, Wi = images.shape
     dev = images.device
     off = torch.randint(-pad, pad + 1, (2, B * V), device=dev, generator=generator)  # (dy, dx) per view
-    rows = (off[0][:, None] + torch.arange(H, device=dev)).clamp(0, H - 1)[:, :, None]  # [B·V, H, 1]
-    cols = (off[1][:, None] + torch.arange(W, device=dev)).clamp(0, W - 1)[:, None, :]  # [B·V, 1, W]
+    rows = (off[0][:, None] + torch.arange(Hi, device=dev)).clamp(0, Hi - 1)[:, :, None]  # [B·V, Hi, 1]
+    cols = (off[1][:, None] + torch.arange(Wi, device=dev)).clamp(0, Wi - 1)[:, None, :]  # [B·V, 1, Wi]
     n = torch.arange(B * V, device=dev)[:, None, None]
-    out = images.reshape(B * V, C, H, W).permute(0, 2, 3, 1)[n, rows, cols]  # [B·V, H, W, C]
-    return out.permute(0, 3, 1, 2).reshape(B, V, C, H, W)
+    out = images.reshape(B * V, C, Hi, Wi).permute(0, 2, 3, 1)[n, rows, cols]  # [B·V, Hi, Wi, C]
+    return out.permute(0, 3, 1, 2).reshape(B, V, C, Hi, Wi)
 
 
 class VLBackbone(nn.Module):
@@ -539,7 +323,7 @@ class ContactGate(nn.Module):
         self.net = nn.Sequential(nn.Linear(4 * TACTILE_SHAPE[0], 32), nn.GELU(approximate="tanh"), nn.Linear(32, 1))
 
     def forward(self, tactile: torch.Tensor, z_tac: torch.Tensor) -> torch.Tensor:
-        now, first = tactile[:, -1].flatten(2), tactile[:, 0].flatten(2)  # [B, F, 28] each
+        now, first = tactile[:, -1].flatten(2), tactile[:, 0].flatten(2)  # [B, F, 7·4] each
         feats = torch.cat([now.mean(-1), now.amax(-1), (now - first).mean(-1), (now - first).abs().amax(-1)], -1)  # [B, 4F]
         g = torch.sigmoid(self.net(feats))  # [B, 1]
         return g[:, :, None] * z_tac  # [B, Lc, D]
@@ -653,12 +437,15 @@ class ActionExpert(nn.Module):
         return [blk.cross_attn.project_kv(prefix) for blk in self.blocks]
 
     def modulations(self, t: torch.Tensor) -> list[torch.Tensor]:
-        """Flow time [N] -> each block's AdaRMSNorm modulations [N, 1, 9E] (sinusoidal embedding + MLP)."""
+        """Flow times t [B] -> each block's AdaRMSNorm modulations [B, 1, 9E] (sinusoidal embedding + MLP).
+
+        `sample_actions` passes its `flow_steps` integration times instead of a batch's: [flow_steps, 1, 9E].
+        """
         E = self.pos.shape[-1]
         freqs = torch.exp(-math.log(10_000.0) * torch.arange(E // 2, device=t.device) / (E // 2))  # [E/2]
-        ang = t[:, None] * 1000.0 * freqs  # [N, E/2]
-        cond = self.time_mlp(torch.cat([ang.sin(), ang.cos()], dim=-1))  # [N, E]
-        return [blk.mod(F.silu(cond))[:, None] for blk in self.blocks]  # L × [N, 1, 9E]
+        ang = t[:, None] * 1000.0 * freqs  # [B, E/2]
+        cond = self.time_mlp(torch.cat([ang.sin(), ang.cos()], dim=-1))  # [B, E]
+        return [blk.mod(F.silu(cond))[:, None] for blk in self.blocks]  # expert_layers × [B, 1, 9E]
 
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, kv: list, prefix_mask: torch.Tensor,
                 mods: list[torch.Tensor] | None = None) -> torch.Tensor:
@@ -812,8 +599,8 @@ class ForeTacVLA(nn.Module):
         x = torch.randn((B, c.horizon, c.action_dim), device=prefix.device, generator=generator)  # x_1 = ε
         dt = 1.0 / c.flow_steps
         # The integration times are known in advance: every step's time modulations in one call.
-        times = 1.0 - dt * torch.arange(c.flow_steps, device=prefix.device, dtype=prefix.dtype)  # [steps]
-        mods = self.expert.modulations(times)  # L × [steps, 1, 9E]
+        times = 1.0 - dt * torch.arange(c.flow_steps, device=prefix.device, dtype=prefix.dtype)  # [flow_steps]
+        mods = self.expert.modulations(times)  # expert_layers × [flow_steps, 1, 9E]
         for i in range(c.flow_steps):
             t = times[i].expand(B)  # [B]
             x = x - dt * self.expert(x, t, kv, prefix_mask, [m[i:i + 1] for m in mods])  # x_{t-dt} = x_t - dt·v
@@ -852,6 +639,42 @@ class ForeTacVLA(nn.Module):
 
 
 # =============================================================================================
+# LoRA (Sec. III-D): low-rank adapters on the pretrained parts
+# =============================================================================================
+class LoRALinear(nn.Linear):
+    """nn.Linear with a low-rank adapter: y = W x + b + (α/r)·B A x, with B zero-initialized.
+
+    The base weight keeps the name `weight`, so a checkpoint without adapters loads unchanged, and
+    at initialization the output equals the base layer's (B = 0).
+    """
+
+    def __init__(self, in_features: int, out_features: int, bias: bool = True, rank: int = 8, alpha: float = 16.0):
+        super().__init__(in_features, out_features, bias=bias)
+        self.rank, self.scale = rank, alpha / rank
+        self.lora_A = nn.Parameter(torch.randn(rank, in_features) / math.sqrt(in_features))
+        self.lora_B = nn.Parameter(torch.zeros(out_features, rank))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return super().forward(x) + self.scale * F.linear(F.linear(x, self.lora_A), self.lora_B)
+
+
+def apply_lora(module: nn.Module, rank: int, alpha: float) -> None:
+    """Swap every nn.Linear below `module` for a LoRALinear and freeze the base weights (in place)."""
+    for name, child in list(module.named_children()):
+        if isinstance(child, nn.Linear) and not isinstance(child, LoRALinear):
+            lora = LoRALinear(child.in_features, child.out_features, child.bias is not None, rank, alpha)
+            lora.to(child.weight.device)
+            lora.weight.data.copy_(child.weight.data)
+            if child.bias is not None:
+                lora.bias.data.copy_(child.bias.data)
+            setattr(module, name, lora)
+        else:
+            apply_lora(child, rank, alpha)
+    for name, p in module.named_parameters():
+        p.requires_grad = "lora_" in name
+
+
+# =============================================================================================
 # Checkpoints: weights, full config, normalization statistics and the step, loadable weights_only
 # =============================================================================================
 def save_checkpoint(path: str | Path, model: ForeTacVLA, cfg: Config, normalizer: dict, step: int,
@@ -872,7 +695,7 @@ def save_checkpoint(path: str | Path, model: ForeTacVLA, cfg: Config, normalizer
 
 
 def read_checkpoint(path: str | Path) -> dict:
-    """Load a checkpoint dict with `weights_only=True`; a missing or unreadable file is a UserError."""
+    """Load a checkpoint dict with `weights_only=True`; a missing, unreadable or other-format file is a UserError."""
     p = Path(path)
     if not p.is_file():
         raise UserError(f"checkpoint '{p}' does not exist; pass the path of a .pt file written by `cli.py train`.")
@@ -880,8 +703,11 @@ def read_checkpoint(path: str | Path) -> dict:
         ck = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as e:  # truncated zip, not a torch file, foreign pickle
         raise UserError(f"checkpoint '{p}' cannot be read ({type(e).__name__}); it is corrupted or not a foretac checkpoint.") from None
-    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT or "model" not in ck:
-        raise UserError(f"checkpoint '{p}' is not a foretac checkpoint of format {CHECKPOINT_FORMAT}.")
+    if not isinstance(ck, dict) or not {"format", "config", "model"} <= set(ck):
+        raise UserError(f"checkpoint '{p}' is not a foretac checkpoint; pass a .pt file written by `cli.py train`.")
+    if ck["format"] != CHECKPOINT_FORMAT:
+        raise UserError(f"checkpoint '{p}' has format {ck['format']!r} but this code reads format {CHECKPOINT_FORMAT}; "
+                        f"retrain the model with this code (`cli.py train`).")
     return ck
 
 
@@ -891,14 +717,8 @@ def reshaped_tensors(own: dict[str, torch.Tensor], other: dict[str, torch.Tensor
 
 
 def checkpoint_config(ck: dict) -> Config:
-    """The Config a checkpoint was trained with, filling keys added since it was written with the
-    value the code had then (not today's default), so that older checkpoints rebuild the same layers.
-    (One thing is not restored: the stem's GELU is now the tanh approximation, within 5e-4 of the exact
-    GELU those checkpoints were trained with.)"""
-    conf = {**ck["config"], "model": dict(ck["config"].get("model", {}))}
-    if conf["model"].get("vision_stem") == "conv" and "stem_channels" not in conf["model"]:
-        conf["model"]["stem_channels"] = [16, 32, 64]  # the conv stem before `stem_channels` existed
-    return from_dict(Config, conf)
+    """The Config a checkpoint (a `read_checkpoint` dict) was trained with."""
+    return from_dict(Config, ck["config"])
 
 
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[ForeTacVLA, Config, dict]:
@@ -913,15 +733,15 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tup
     if missing or unexpected or reshaped:
         what = (f"missing {missing[:3]}" if missing else f"unexpected {unexpected[:3]}" if unexpected else
                 f"'{reshaped[0]}' has shape {list(ck['model'][reshaped[0]].shape)}, the config gives {list(own[reshaped[0]].shape)}")
-        raise UserError(f"checkpoint '{path}' does not fit its own config ({what}); it was written by another version.")
+        raise UserError(f"checkpoint '{path}' does not fit its own config ({what}); retrain it with this code (`cli.py train`).")
     model.load_state_dict(ck["model"])
     return model.to(device).eval(), cfg, ck
 
 
-def config_diff(a: Config, b: Config, sections: Sequence[str] = ("model",)) -> list[str]:
-    """Keys of the given sections whose values differ between two configs, as 'section.key'."""
-    out = []
-    for s in sections:
-        da, db = to_dict(getattr(a, s)), to_dict(getattr(b, s))
-        out += [f"{s}.{k}" for k in da if da[k] != db.get(k)]
-    return out
+def resolve_device(name: str) -> torch.device:
+    """'auto' -> cuda when present, else cpu; 'cuda' without a GPU is a user error."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise UserError("device 'cuda' was asked for but no CUDA GPU is available; use --device cpu or auto.")
+    return torch.device(name)

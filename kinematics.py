@@ -4,7 +4,7 @@
   d6=0.0996 m, alpha=(pi/2, 0, 0, pi/2, -pi/2, 0) (Universal Robots' published DH parameters; the base
   frame is UR's DH "base" frame).
 - `dh_frames` takes the parameters as arguments, because a real arm's calibrated values
-  (`robot.ArmConfig.dh_*`) differ from the nominal ones by fractions of a millimetre.
+  (`robot_drivers.ArmConfig.dh_*`) differ from the nominal ones by fractions of a millimetre.
 - `ur_ik` is local damped least squares: the scripted controllers move in small steps, so the seed is
   always close. Deterministic, no randomness.
 

@@ -1,5 +1,5 @@
 # Default ForeTac-VLA configuration: the size that meets the speed targets on 2 CPU cores.
-# Every key is documented on its dataclass in foretac.py (ModelConfig, TrainConfig, EvalConfig).
+# Every key is documented on its dataclass in config.py (ModelConfig, TrainConfig, EvalConfig).
 device: auto
 model:
   variant: foretac

@@ -1,12 +1,14 @@
 # The real cell (paper Sec. IV-A): UR7e + Robotiq 2F-85 + two Robotiq TSF-85 pads + two RealSense D455f.
-# Every key is optional (defaults in robot.py: RobotConfig and its sections); an unknown key is an error.
+# Every key is optional (defaults: robot.py's RobotConfig and SafetyConfig, robot_drivers.py's ArmConfig,
+# GripperConfig, TactileConfig and CameraConfig); an unknown key is an error.
 # Check the cell with:   python cli.py robot-check --robot configs/robot.yaml
 # Calibrate the pads:    python cli.py calibrate-tactile --robot configs/robot.yaml
 
 control_hz: 60.0            # the paper records and controls at 60 Hz
 image_size: [96, 96]        # (H, W) of the model's images: must equal the simulator's image size
 max_steps: 1800             # episode length before truncation (30 s at 60 Hz)
-instructions:               # task name -> instruction given to the policy (use the simulator's wording)
+instructions:               # task name -> instruction given to the policy; replaces the default, which is
+                            # every task's sentence in common.INSTRUCTIONS (the simulator's wording)
   peg: insert the peg into the hole
 
 arm:
@@ -18,7 +20,7 @@ arm:
   home_q: [0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0]   # reset() returns here (rad)
   home_tolerance_rad: 0.005
   tcp_offset_m: 0.174       # flange -> fingertip centre; robot-check prints the error vs the pendant's TCP
-  # dh_a / dh_d / dh_alpha default to the UR7e (= UR5e geometry) DH table
+  # dh_a / dh_d / dh_alpha default to the nominal UR7e (= UR5e geometry) DH table in kinematics.py
 
 gripper:
   port: 63352               # Robotiq URCap socket on the controller

@@ -25,7 +25,7 @@ external_target: [0.49, 0.02, 0.04]  # m, the point it looks at
 low_light_gain: 0.3  # image scale in the low_light condition
 low_light_noise: 6.0  # grey levels, Gaussian noise in the low_light condition
 # object and start poses
-pose_scale: 1.0  # scales every per-episode pose offset (+-2-4 cm at 1); 0 fixes them
+pose_scale: 1.0  # scales every per-episode pose offset (objects +-2-4 cm, start +-1-2 cm at 1); 0 fixes them
 # peg
 peg_offset_range: [0.0015, 0.004]  # m, |hidden hole offset|: > clearance, < chamfer
 peg_clearance: 0.0005  # m per side; tight fit, so a visible-pose insertion jams

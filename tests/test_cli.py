@@ -1,111 +1,121 @@
-"""End-to-end smoke test through the command line: collect (1 oracle episode per task, 32×32 images)
--> train (a few steps of the smoke model) -> eval (1 trial per task), checking the files and JSON.
+"""Tests of the command line (cli.py), run in-process through `cli.main`: train on synthetic episodes
+(synthetic.py), eval in the simulator (slow), and user mistakes: one sentence on stderr, exit status
+2, nothing written. One case runs in a fresh interpreter to see what a user sees.
 
-Run: python -m pytest -q tests/test_cli.py
+Run: python -m pytest -q tests/test_cli.py   (add -m "not slow" for the fast loop)
 """
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-import torch
+
+import cli
+import synthetic
+from common import TASKS
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.yaml"
-sys.path.insert(0, str(ROOT))
-
-
-def run(*args: str, timeout: int = 400) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(ROOT / "cli.py"), *args], cwd=ROOT, capture_output=True, text=True,
-                          timeout=timeout)
 
 
 @pytest.fixture(scope="module")
-def pipeline_run(tmp_path_factory) -> Path:
-    tmp = tmp_path_factory.mktemp("e2e")
-    r = run("collect", "--tasks", "all", "--episodes", "1", "--out", str(tmp / "data"), "--workers", "2",
-            "--image-size", "32", "--no-progress")
-    assert r.returncode == 0, r.stderr[-3000:]
-    r = run("train", "--data", str(tmp / "data"), "--out", str(tmp / "run"), "--config", str(SMOKE),
-            "--steps", "6", "--no-progress")
-    assert r.returncode == 0, r.stderr[-3000:]
-    r = run("eval", "--ckpt", str(tmp / "run" / "last.pt"), "--tasks", "all", "--trials", "1", "--out",
-            str(tmp / "eval"), "--record", str(tmp / "gifs"), "--no-progress")
-    assert r.returncode == 0, r.stderr[-3000:]
-    (tmp / "eval_stdout.txt").write_text(r.stdout)
-    return tmp
+def dataset(tmp_path_factory) -> Path:
+    return synthetic.make_dataset(tmp_path_factory.mktemp("data") / "demos", episodes_per_task=2, steps=30)
 
 
-def test_collect_writes_whole_episodes_and_metadata(pipeline_run):
-    meta = json.loads((pipeline_run / "data" / "meta.json").read_text())
-    assert meta["finished"] and meta["fps"] == 60 and meta["image_size"] == 32
-    assert sorted(e["task"] for e in meta["episodes"]) == ["cap", "chip", "peg", "wipe"]
-    files = sorted(p.name for p in (pipeline_run / "data").glob("*.npz"))
-    assert files == sorted(e["file"] for e in meta["episodes"])
-    assert not list((pipeline_run / "data").glob("*.tmp"))
+@pytest.fixture(scope="module")
+def trained(dataset, tmp_path_factory) -> tuple[Path, str]:
+    """`cli.py train` for 6 steps of the smoke model -> (run folder, its stdout)."""
+    run = tmp_path_factory.mktemp("train") / "run"
+    stdout = io.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        rc = cli.main(["train", "--data", str(dataset), "--out", str(run), "--config", str(SMOKE), "--steps", "6",
+                       "--no-progress"])
+    assert rc == 0
+    return run, stdout.getvalue()
 
 
-def test_collect_rerun_resumes_without_redoing(pipeline_run):
-    before = {p.name: p.stat().st_mtime_ns for p in (pipeline_run / "data").glob("*.npz")}
-    r = run("collect", "--tasks", "all", "--episodes", "1", "--out", str(pipeline_run / "data"), "--workers", "2",
-            "--image-size", "32", "--no-progress")
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert {p.name: p.stat().st_mtime_ns for p in (pipeline_run / "data").glob("*.npz")} == before
-
-
-def test_train_writes_checkpoint_log_and_summary(pipeline_run):
-    run_dir = pipeline_run / "run"
-    assert (run_dir / "last.pt").is_file()
-    log = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
+def test_train_writes_checkpoint_log_and_summary(trained):
+    run, stdout = trained
+    assert stdout.splitlines()[-1].startswith("trained foretac to step 6/6 ")
+    assert (run / "last.pt").is_file()
+    log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     assert log[-1]["step"] == 6 and {"loss", "action_loss", "forecast_loss", "samples_per_s"} <= set(log[-1]) | set(log[-2])
-    summary = json.loads((run_dir / "summary.json").read_text())
-    assert summary["step"] == 6 and summary["variant"] == "foretac"
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["step"] == 6 and summary["variant"] == "foretac" and summary["last"] == str(run / "last.pt")
 
 
-def test_eval_writes_table_json_jsonl_and_gifs(pipeline_run):
-    res = json.loads((pipeline_run / "eval" / "results.json").read_text())
-    assert set(res["tasks"]) == {"peg", "chip", "cap", "wipe"}
-    assert res["average"]["trials"] == 4 and 0 <= res["average"]["rate"] <= 1
+@pytest.mark.slow
+def test_eval_prints_the_table_and_writes_json_jsonl_and_gifs(trained, tmp_path, capsys):
+    run, _ = trained
+    out = tmp_path / "eval"
+    assert cli.main(["eval", "--ckpt", str(run / "last.pt"), "--tasks", "peg", "--trials", "1", "--out", str(out),
+                     "--record", str(tmp_path / "gifs"), "--no-progress"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert set(res["tasks"]) == {"peg"} and res["average"]["trials"] == 1
     lo, hi = res["average"]["ci95"]
     assert 0 <= lo <= res["average"]["rate"] <= hi <= 1
-    lines = (pipeline_run / "eval" / "episodes.jsonl").read_text().splitlines()
-    assert len(lines) == 4 and all(json.loads(x)["seed"] >= 1_000_000 for x in lines)
-    assert len(list((pipeline_run / "gifs").glob("*.gif"))) == 4
-    out = (pipeline_run / "eval_stdout.txt").read_text()
-    assert "average" in out and "forecast MAE" in out
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 1 and json.loads(lines[0])["seed"] >= 1_000_000
+    assert len(list((tmp_path / "gifs").glob("*.gif"))) == 1
+    printed = capsys.readouterr().out
+    assert printed.splitlines()[0].split() == ["variant", "condition", "peg", "average"]
+    assert "forecast MAE on rollouts" in printed and f"results: {out}/results.json" in printed
 
 
-def test_bad_input_exits_2_with_one_sentence(pipeline_run, tmp_path):
-    cases = [
-        ("train", "--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "o")),
-        ("train", "--data", str(pipeline_run / "data"), "--out", str(tmp_path / "o"), "--set", "train.stepz=3"),
-        ("train", "--data", str(pipeline_run / "data"), "--out", str(tmp_path / "o")),  # 64x64 config on 32x32 data
-        ("eval", "--ckpt", str(pipeline_run / "run" / "last.pt"), "--tasks", "juggle"),
-        ("eval", "--ckpt", str(pipeline_run / "run" / "last.pt"), "--condition", "foggy"),
-        ("collect", "--tasks", "juggle", "--episodes", "1", "--out", str(tmp_path / "c")),
-        ("train", "--data", str(pipeline_run / "data"), "--out", str(tmp_path / "o"), "--config", str(tmp_path / "no.yaml")),
+def test_user_errors_exit_2_with_one_sentence(dataset, trained, tmp_path, capsys):
+    run, _ = trained
+    ckpt = str(run / "last.pt")
+    cases = [  # (arguments, a word the sentence must contain)
+        (["train", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "o"), "--config", str(SMOKE)], "does not exist"),
+        (["train", "--data", str(dataset), "--out", str(tmp_path / "o"), "--config", str(SMOKE), "--set", "train.stepz=3"],
+         "train.stepz"),
+        (["train", "--data", str(dataset), "--out", str(tmp_path / "o"), "--config", str(SMOKE), "--set", "model.widht=3"],
+         "model.widht"),
+        (["train", "--data", str(dataset), "--out", str(tmp_path / "o")], "image_size=32"),  # 64x64 config, 32x32 data
+        (["train", "--data", str(dataset), "--out", str(tmp_path / "o"), "--config", str(tmp_path / "no.yaml")], "no.yaml"),
+        (["train", "--data", str(dataset), "--out", str(run), "--config", str(SMOKE), "--steps", "6"], "already holds a run"),
+        (["eval", "--ckpt", str(tmp_path / "none.pt")], "none.pt"),
+        (["eval", "--ckpt", str(tmp_path / "none.pt"), "--tasks", "juggle"], "juggle"),
+        (["eval", "--ckpt", ckpt, "--tasks", "juggle"], "juggle"),
+        (["eval", "--ckpt", ckpt, "--condition", "foggy"], "foggy"),
+        (["eval", "--ckpt", ckpt, "--seed", "1000", "--tasks", "peg", "--out", str(tmp_path / "o")], "--seed"),
+        (["collect", "--tasks", "juggle", "--episodes", "1", "--out", str(tmp_path / "o")], "juggle"),
+        (["bench", "--variants", "foretac,gpt", "--out", str(tmp_path / "o")], "gpt"),
+        (["bench", "--conditions", "normal,foggy", "--out", str(tmp_path / "o")], "foggy"),
+        (["experts", "--modes", "oracle,psychic"], "psychic"),
     ]
-    for args in cases:
-        r = run(*args, timeout=120)
-        assert r.returncode == 2, (args, r.stderr[-1500:])
-        lines = [x for x in r.stderr.splitlines() if x.strip()]
-        assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in r.stderr, (args, r.stderr)
+    for args, word in cases:
+        assert cli.main(args) == 2, args
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and err.count("\n") == 1 and word in err, (args, err)
     assert not (tmp_path / "o").exists()
+    with pytest.raises(SystemExit) as exit_:  # argparse's own usage errors end with status 2 as well
+        cli.main(["train", "--data", str(dataset)])
+    assert exit_.value.code == 2 and "--out" in capsys.readouterr().err
 
 
-def test_demo_runs_every_stage_with_its_sim_settings(tmp_path):
-    """pipeline.demo on a tiny setting: the demo's sim settings reach collection and evaluation."""
-    import pipeline
+def test_corrupted_episode_is_named(dataset, tmp_path, capsys):
+    broken = tmp_path / "broken"
+    shutil.copytree(dataset, broken, ignore=shutil.ignore_patterns(".cache"))
+    victim = sorted(broken.glob("*.npz"))[1]
+    victim.write_bytes(victim.read_bytes()[: 200])
+    assert cli.main(["train", "--data", str(broken), "--out", str(tmp_path / "o"), "--config", str(SMOKE)]) == 2
+    assert victim.name in capsys.readouterr().err
+    assert not (tmp_path / "o" / "last.pt").exists()
 
-    settings = {"tasks": ("peg",), "episodes": 1, "steps": 2, "trials": 1,
-                "overrides": ["model.width=32", "model.expert_width=32", "model.n_heads=2", "train.batch_size=4",
-                              "train.warmup_steps=1", "train.val_every=2", "train.ckpt_every=2"]}
-    res = pipeline.demo(tmp_path, device="cpu", settings=settings, progress=False)
-    meta = json.loads((tmp_path / "data" / "meta.json").read_text())
-    assert meta["sim_config"]["pose_scale"] == pipeline.DEMO["sim"]["pose_scale"]
-    assert res["tasks"]["peg"]["trials"] == 1
-    ck = torch.load(tmp_path / "foretac" / "last.pt", weights_only=True)
-    assert json.loads(ck["extra"]["sim_config"])["pose_scale"] == pipeline.DEMO["sim"]["pose_scale"]
+
+def test_a_user_error_in_a_fresh_interpreter_is_one_line_without_banner(tmp_path):
+    """What a user sees: no traceback, no pybullet build banner, one sentence, status 2."""
+    r = subprocess.run([sys.executable, str(ROOT / "cli.py"), "eval", "--ckpt", str(tmp_path / "none.pt"),
+                        "--tasks", ",".join(TASKS)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr[-2000:]
+    lines = [x for x in r.stderr.splitlines() if x.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "none.pt" in lines[0], r.stderr
+    assert "pybullet" not in r.stdout + r.stderr and not r.stdout

@@ -1,23 +1,24 @@
-"""Tests of data.py: episode files, metadata, collect (against a small fake env), windowing, normalization,
-split, the cached dataset and its batches.
+"""Tests of data.py and collect.py: episode files, metadata, format versions, collect (against a small fake
+env, and a few slow ones through the real simulator), windowing, normalization, delta actions, split, the
+cached dataset and its batches.
 
-Run: .venv/bin/python -m pytest tests/test_data.py -q
+Run: .venv/bin/python -m pytest tests/test_data.py -q   (add -m "not slow" to skip the spawning ones)
 """
 from __future__ import annotations
 
 import json
 import os
-import sys
+import re
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-import data  # noqa: E402
-from common import UserError  # noqa: E402
+import collect
+import data
+import synthetic
+from common import UserError
 
 IMG = 8  # image size of the fake env
 
@@ -224,11 +225,34 @@ def test_normalizer_state_dict_survives_weights_only_checkpoint(tmp_path):
         data.Normalizer.from_state_dict({"state_q01": [0.0]})
 
 
+def test_to_delta_and_from_delta_are_inverse_and_leave_their_inputs_alone():
+    rng = np.random.default_rng(3)
+    chunk = rng.normal(size=(4, 5, 7)).astype(np.float32)  # [B, H, A]
+    state = rng.normal(size=(4, 7)).astype(np.float32)  # [B, S]
+    chunk0, state0 = chunk.copy(), state.copy()
+    d = data.to_delta(chunk, state, data.JOINTS)  # [B, H, A]
+    assert np.array_equal(chunk, chunk0) and np.array_equal(state, state0)
+    for b in range(4):
+        for h in range(5):
+            assert np.array_equal(d[b, h, :6], chunk[b, h, :6] - state[b, :6]) and d[b, h, 6] == chunk[b, h, 6]
+    back = data.from_delta(d, state, data.JOINTS)
+    assert not np.shares_memory(back, d) and np.array_equal(d, data.to_delta(chunk0, state0, 6))
+    np.testing.assert_allclose(back, chunk, atol=1e-6)
+    np.testing.assert_array_equal(data.from_delta(d[0], state[0], 6), back[0])  # one chunk [H, A], state [S]
+    ct, st = torch.from_numpy(chunk), torch.from_numpy(state)
+    dt = data.to_delta(ct, st, 6)
+    assert torch.equal(dt, torch.from_numpy(d)) and torch.equal(ct, torch.from_numpy(chunk0))
+    bt = data.from_delta(dt, st, 6)
+    assert torch.equal(bt, torch.from_numpy(back)) and torch.equal(dt, torch.from_numpy(d))
+    same = data.to_delta(chunk, state, 0)
+    assert np.array_equal(same, chunk) and not np.shares_memory(same, chunk)
+
+
 # ---------------------------------------------------------------------------------------------
 # collect with the fake env, metadata, split
 # ---------------------------------------------------------------------------------------------
 def run_collect(out: Path, workers: int = 1, episodes: int = 3, tasks=("peg", "chip"), factory=fake_factory, **kw):
-    return data.collect(list(tasks), episodes, out, workers=workers, seed=0, image_size=IMG, progress=False,
+    return collect.collect(list(tasks), episodes, out, workers=workers, seed=0, image_size=IMG, progress=False,
                         env_factory=factory, **kw)
 
 
@@ -255,7 +279,7 @@ def test_collect_writes_episodes_and_metadata(collected):
         assert ep["state"].shape[0] == e["steps"] == 5 + e["seed"] % 7
         # the action at t is the one the expert chose from the observation at t
         assert np.allclose(ep["actions"][:, :6], -ep["state"][:, :6])
-    lines = (collected / data.ATTEMPTS_NAME).read_text().splitlines()
+    lines = (collected / collect.ATTEMPTS_NAME).read_text().splitlines()
     assert len(lines) == 8  # per task 3 successes + the failed attempt 1 (seeds 1 and 100001)
     data.check_metadata(meta, image_size=IMG, n_cams=2)
     with pytest.raises(UserError, match="image_size=8 but the config asks for 64"):
@@ -298,13 +322,14 @@ def test_interrupted_collect_resumes_to_the_same_dataset(tmp_path, collected):
     with pytest.raises(UserError, match="did not finish"):
         data.read_metadata(out)
     with pytest.raises(UserError, match="seed=0"):
-        data.collect(["peg"], 3, out, seed=5, image_size=IMG, progress=False, env_factory=fake_factory)
+        collect.collect(["peg"], 3, out, seed=5, image_size=IMG, progress=False, env_factory=fake_factory)
     run_collect(out)
     a, b = data.read_metadata(out), data.read_metadata(collected)
     assert a["episodes"] == b["episodes"]
     assert all(episodes_equal(out / e["file"], collected / e["file"]) for e in a["episodes"])
 
 
+@pytest.mark.slow
 def test_collect_does_not_depend_on_workers(tmp_path, collected):
     out = tmp_path / "two_workers"
     run_collect(out, workers=2)
@@ -421,6 +446,34 @@ def test_get_batch_matches_items_and_a_naive_reference(collected):
         assert batch["instruction"][b] == ep["instruction"] and batch["task"][b] == ep["task"]
 
 
+def test_delta_actions_in_the_dataset_and_their_statistics(collected):
+    """delta_dims=JOINTS: statistics and batches against plain loops over the episode files."""
+    files = data.metadata_files(data.read_metadata(collected))
+    norm = data.delta_chunk_stats(files, 6, data.JOINTS)
+    eps = [data.load_episode(f) for f in files]
+
+    def delta(ep, t, k):  # action t+k of a chunk taken at t, joints relative to the state at t
+        a = ep["actions"][min(t + k, len(ep["state"]) - 1)].copy()
+        a[:6] -= ep["state"][t, :6]
+        return a
+
+    chunks = [delta(ep, t, k) for ep in eps for t in range(len(ep["state"])) for k in range(6)]
+    ref = data.Normalizer.fit(np.concatenate([e["state"] for e in eps]), np.stack(chunks))
+    for k in ("state_q01", "state_q99", "action_q01", "action_q99"):
+        np.testing.assert_array_equal(getattr(norm, k), getattr(ref, k))
+    assert not np.allclose(norm.action_q01, data.Normalizer.from_episodes(files).action_q01)
+    ds = data.EpisodeDataset(files, norm, horizon=6, history=3, offsets=(1, 3), delta_dims=data.JOINTS)
+    idx = np.random.default_rng(1).integers(0, len(ds), size=12)
+    batch = ds.get_batch(idx)
+    assert torch.equal(batch["actions"], data.collate([ds[int(i)] for i in idx])["actions"])
+    rows = [(e, t) for e, ep in enumerate(eps) for t in range(len(ep["state"]))]
+    for b, i in enumerate(idx):
+        e, t = rows[i]
+        for k in range(6):
+            np.testing.assert_allclose(batch["actions"][b, k].numpy(), norm.normalize_actions(delta(eps[e], t, k)),
+                                       atol=1e-6)
+
+
 def test_cache_is_reused_and_rebuilt_when_files_change(tmp_path):
     files = [data.save_episode(tmp_path / f"peg_{i:06d}.npz", make_episode(T=5, seed=i)) for i in range(2)]
     norm = identity_normalizer()
@@ -461,11 +514,11 @@ def test_cli_collect_unknown_task_exits_2(capsys):
     assert "unknown task 'bogus'" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_collect_with_the_real_simulator_is_worker_independent(tmp_path):
     """One oracle demonstration of two tasks through the real sim, with 1 and with 2 workers."""
-    pytest.importorskip("sim")
-    a = data.collect(["peg", "wipe"], 1, tmp_path / "w1", workers=1, image_size=16, progress=False)
-    data.collect(["peg", "wipe"], 1, tmp_path / "w2", workers=2, image_size=16, progress=False)
+    a = collect.collect(["peg", "wipe"], 1, tmp_path / "w1", workers=1, image_size=16, progress=False)
+    collect.collect(["peg", "wipe"], 1, tmp_path / "w2", workers=2, image_size=16, progress=False)
     assert all(r["episodes"] == 1 for r in a["tasks"].values())
     m1, m2 = data.read_metadata(tmp_path / "w1"), data.read_metadata(tmp_path / "w2")
     assert m1["episodes"] == m2["episodes"] and m1["sim_config"] == m2["sim_config"] is not None
@@ -478,24 +531,24 @@ def test_collect_with_the_real_simulator_is_worker_independent(tmp_path):
     assert (b["tactile"] >= 0).all() and (b["tactile"] <= 1).all()  # sensor units, not normalized
 
 
+@pytest.mark.slow
 def test_collect_sim_settings_reach_the_workers_and_guard_resume(tmp_path):
     """--sim-set pose_scale=0 reaches the spawned workers, is recorded, and a resume must repeat it."""
-    pytest.importorskip("sim")
     out = tmp_path / "p0"
-    data.collect(["peg"], 1, out, workers=2, image_size=16, progress=False, sim_config={"pose_scale": 0.0})
+    collect.collect(["peg"], 1, out, workers=2, image_size=16, progress=False, sim_config={"pose_scale": 0.0})
     meta = data.read_metadata(out)
     assert meta["sim_config"]["pose_scale"] == 0.0 and meta["settings"]["sim"] == {"pose_scale": 0.0}
     with pytest.raises(UserError, match="sim="):
-        data.collect(["peg"], 1, out, workers=1, image_size=16, progress=False)
+        collect.collect(["peg"], 1, out, workers=1, image_size=16, progress=False)
     with pytest.raises(UserError, match="unknown config key 'sim.pose_sclae'"):
-        data.collect(["peg"], 1, tmp_path / "bad", image_size=16, progress=False, sim_config={"pose_sclae": 0.0})
+        collect.collect(["peg"], 1, tmp_path / "bad", image_size=16, progress=False, sim_config={"pose_sclae": 0.0})
     assert not (tmp_path / "bad").exists()
     with pytest.raises(UserError, match="pose_scale"):
-        data.collect(["peg"], 1, tmp_path / "neg", image_size=16, progress=False, sim_config={"pose_scale": -1.0})
+        collect.collect(["peg"], 1, tmp_path / "neg", image_size=16, progress=False, sim_config={"pose_scale": -1.0})
 
 
 def test_record_attempt_records_the_expert_label_and_executes_the_action():
-    """An expert with a `label` (sim.Expert's DART detours) has the label recorded, its action executed."""
+    """An expert with a `label` (the oracle's DART detours) has the label recorded, its action executed."""
     class LabellingExpert(FakeExpert):
         def act(self, obs):
             a = super().act(obs)
@@ -503,31 +556,40 @@ def test_record_attempt_records_the_expert_label_and_executes_the_action():
             return a
 
     env = FakeEnv("peg")
-    ep = data.record_attempt(env, LabellingExpert(env), "peg", seed=3)
+    ep = collect.record_attempt(env, LabellingExpert(env), "peg", seed=3)
     env2 = FakeEnv("peg")
-    ep2 = data.record_attempt(env2, FakeExpert(env2), "peg", seed=3)
+    ep2 = collect.record_attempt(env2, FakeExpert(env2), "peg", seed=3)
     assert np.allclose(ep["actions"], ep2["actions"] + 1.0)  # recorded: the labels
     assert np.array_equal(ep["state"], ep2["state"])  # executed: the same actions, so the same states
 
 
-def test_simulator_data_from_before_format_2_is_refused(tmp_path):
-    """Old sim folders (detours recorded as actions, old camera) cannot be trained on or resumed; real ones can."""
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import fakes
-
-    folder = fakes.make_dataset(tmp_path / "old", episodes_per_task=1, steps=10, image_size=8)
+def test_other_format_versions_are_refused(tmp_path):
+    """A folder or an episode file of another format version, sim or real, is refused with one sentence:
+    it cannot be trained on, indexed or resumed."""
+    folder = synthetic.make_dataset(tmp_path / "old", episodes_per_task=1, steps=10, image_size=8)
     meta_path = folder / data.META_NAME
     meta = json.loads(meta_path.read_text())
-    data.read_metadata(folder)  # today's format reads
-    meta["format_version"] = 1
-    meta_path.write_text(json.dumps(meta))
-    with pytest.raises(UserError, match="format version 1.*collect them again"):
-        data.read_metadata(folder)
-    with pytest.raises(UserError, match="format version 1"):
-        data.collect(["peg"], 1, folder, progress=False, image_size=8, env_factory=fake_factory)
-    meta["env"] = meta["settings"]["env"] = "real"
-    meta_path.write_text(json.dumps(meta))
-    assert data.read_metadata(folder)["env"] == "real"
+    data.read_metadata(folder)  # this code's format reads
+    for env in ("sim", "real"):
+        for version in (data.FORMAT_VERSION - 1, data.FORMAT_VERSION + 1):
+            meta["format_version"], meta["env"], meta["settings"]["env"] = version, env, env
+            meta_path.write_text(json.dumps(meta))
+            with pytest.raises(UserError, match=f"format version {version} but this code reads only version "
+                                                f"{data.FORMAT_VERSION}; collect the demonstrations again") as e:
+                data.read_metadata(folder)
+            assert str(meta_path) in str(e.value) and str(e.value).count(";") == 1
+    with pytest.raises(UserError, match=f"format version {data.FORMAT_VERSION + 1} but"):
+        collect.collect(["peg"], 1, folder, progress=False, image_size=8, env_factory=fake_factory)
+    # an episode file of another version, whatever its folder says
+    ep = data.load_episode(next(folder.glob("peg_*.npz")))
+    old = tmp_path / "peg_000009.npz"
+    np.savez(old, **{k: np.asarray(v) for k, v in {**ep, "format_version": data.FORMAT_VERSION - 1}.items()})
+    with pytest.raises(UserError, match=re.escape(f"'{old}' has format version {data.FORMAT_VERSION - 1} but")):
+        data.load_episode(old)
+    with pytest.raises(UserError, match="collect the demonstrations again"):
+        data.index_folder(tmp_path, env="real", fps=30.0)
+    with pytest.raises(ValueError, match="format version"):
+        data.save_episode(tmp_path / "peg_000010.npz", {**ep, "format_version": data.FORMAT_VERSION - 1})
 
 
 def test_cli_sim_set_errors_exit_2(tmp_path, capsys):

@@ -1,9 +1,13 @@
-"""Tests of the model in foretac.py, on CPU with the tiny smoke config.
+"""Tests of the model in foretac.py and its configuration in config.py, on CPU with the tiny smoke config.
 
 Run: python -m pytest -q tests/test_model.py
+
+Every random draw is seeded: data through local `torch.Generator`s, module initialization (which
+reads torch's global generator) inside `seeded(...)`, which restores the global state afterwards.
 """
 from __future__ import annotations
 
+import ast
 import copy
 import math
 import sys
@@ -12,26 +16,36 @@ from pathlib import Path
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import foretac  # noqa: E402
-from common import UserError  # noqa: E402
+import config
+import foretac
+from common import VARIANTS, UserError
+from config import Config, ModelConfig, load_config
 
 SMOKE = Path(__file__).resolve().parents[1] / "configs" / "smoke.yaml"
-TACTILE_VARIANTS = [v for v in foretac.VARIANTS if v != "vla"]
 FORECAST_VARIANTS = ["foretac", "cross_forecast"]
 
 
-def make_cfg(variant: str = "foretac", *overrides: str) -> foretac.Config:
-    return foretac.load_config(SMOKE, [f"model.variant={variant}", *overrides])
+def seeded(seed: int, build):
+    """`build()` with torch's global generator seeded to `seed` (module init draws from it), state restored."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return build()
+
+
+def gen(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+def make_cfg(variant: str = "foretac", *overrides: str) -> Config:
+    return load_config(SMOKE, [f"model.variant={variant}", *overrides])
 
 
 def make_model(variant: str = "foretac", *overrides: str, seed: int = 0) -> foretac.ForeTacVLA:
-    torch.manual_seed(seed)
-    return foretac.ForeTacVLA(make_cfg(variant, *overrides))
+    return seeded(seed, lambda: foretac.ForeTacVLA(make_cfg(variant, *overrides)))
 
 
-def make_batch(cfg: foretac.ModelConfig, B: int = 3, seed: int = 0) -> dict:
-    g = torch.Generator().manual_seed(seed)
+def make_batch(cfg: ModelConfig, B: int = 3, seed: int = 0) -> dict:
+    g = gen(seed)
     s = cfg.image_size
     return {
         "images": torch.randint(0, 256, (B, cfg.n_cams, 3, s, s), dtype=torch.uint8, generator=g),
@@ -45,15 +59,15 @@ def make_batch(cfg: foretac.ModelConfig, B: int = 3, seed: int = 0) -> dict:
 
 
 def sample(model: foretac.ForeTacVLA, obs: dict, seed: int = 0) -> torch.Tensor:
-    return model.eval().sample_actions(obs, generator=torch.Generator().manual_seed(seed))
+    return model.eval().sample_actions(obs, generator=gen(seed))
 
 
 def loss_with(model, batch, progress, seed=0):
-    return model.loss(batch, progress, generator=torch.Generator().manual_seed(seed))
+    return model.loss(batch, progress, generator=gen(seed))
 
 
 # ---------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("variant", foretac.VARIANTS)
+@pytest.mark.parametrize("variant", VARIANTS)
 def test_every_variant_trains_one_step_and_samples(variant):
     model = make_model(variant)
     cfg = model.cfg
@@ -72,12 +86,12 @@ def test_every_variant_trains_one_step_and_samples(variant):
     assert actions.shape == (3, cfg.horizon, cfg.action_dim) and torch.isfinite(actions).all()
 
 
-@pytest.mark.parametrize("variant", foretac.VARIANTS)
+@pytest.mark.parametrize("variant", VARIANTS)
 def test_tactile_input_reaches_actions_only_for_tactile_variants(variant):
     model = make_model(variant)
     batch = make_batch(model.cfg)
     a0 = sample(model, batch)
-    other = dict(batch, tactile=torch.rand_like(batch["tactile"]))
+    other = dict(batch, tactile=torch.rand(batch["tactile"].shape, generator=gen(1)))
     a1 = sample(model, other)
     if variant == "vla":
         assert torch.equal(a0, a1)
@@ -85,7 +99,7 @@ def test_tactile_input_reaches_actions_only_for_tactile_variants(variant):
         assert (a0 - a1).abs().max() > 1e-4
 
 
-@pytest.mark.parametrize("variant", foretac.VARIANTS)
+@pytest.mark.parametrize("variant", VARIANTS)
 @pytest.mark.parametrize("key", ["images", "instruction", "state"])
 def test_images_instruction_state_reach_actions(variant, key):
     model = make_model(variant)
@@ -119,7 +133,7 @@ def test_future_tokens_reach_action_expert(variant):
 def test_curriculum_ground_truth_then_prediction(variant):
     model = make_model(variant).train()
     batch = make_batch(model.cfg)
-    other = dict(batch, tactile_future=torch.rand_like(batch["tactile_future"]))
+    other = dict(batch, tactile_future=torch.rand(batch["tactile_future"].shape, generator=gen(1)))
     switch = model.cfg.curriculum_switch
     # Before the switch the ground-truth future feeds the future tokens: action loss depends on it.
     _, m0 = loss_with(model, batch, switch - 0.01)
@@ -149,9 +163,9 @@ def test_forecast_loss_targets_change_from_the_current_frame(variant):
 def test_sample_with_forecast_matches_the_separate_doors():
     model = make_model("foretac").eval()
     batch = make_batch(model.cfg)
-    a, f = model.sample_with_forecast(batch, generator=torch.Generator().manual_seed(0))
+    a, f = model.sample_with_forecast(batch, generator=gen(0))
     assert torch.equal(a, sample(model, batch)) and torch.allclose(f, model.forecast(batch))
-    assert make_model("vla").eval().sample_with_forecast(batch)[1] is None
+    assert make_model("vla").eval().sample_with_forecast(batch, generator=gen(0))[1] is None
 
 
 def test_forecast_shape_and_errors():
@@ -176,7 +190,7 @@ def test_action_mask_excludes_steps_past_episode_end():
     seen = {}
     model.expert.register_forward_hook(lambda m, inp, out: seen.update(x_t=inp[0], t=inp[1], v=out))
     _, metrics = loss_with(model, batch, 0.5, seed=4)
-    g = torch.Generator().manual_seed(4)
+    g = gen(4)
     u = torch.rand(3, generator=g)
     noise = torch.randn(batch["actions"].shape, generator=g)
     t = 0.999 * u.pow(1 / 1.5) + 0.001
@@ -190,9 +204,9 @@ def test_action_mask_excludes_steps_past_episode_end():
 
 # ---------------------------------------------------------------------------------------------
 def test_attention_matches_naive_reference():
-    torch.manual_seed(0)
-    attn = foretac.Attention(16, 4, ctx_dim=8)
-    x, ctx = torch.randn(2, 5, 16), torch.randn(2, 7, 8)
+    attn = seeded(0, lambda: foretac.Attention(16, 4, ctx_dim=8))
+    g = gen(1)
+    x, ctx = torch.randn(2, 5, 16, generator=g), torch.randn(2, 7, 8, generator=g)
     mask = torch.tensor([[1, 1, 1, 1, 1, 0, 0], [1, 1, 1, 1, 1, 1, 1]], dtype=torch.bool)
     q = attn.q(x).view(2, 5, 4, 4).transpose(1, 2)
     k, v = attn.kv(ctx).view(2, 7, 2, 4, 4).permute(2, 0, 3, 1, 4)
@@ -208,8 +222,7 @@ def test_cached_prefix_sampler_matches_naive_euler():
     c = model.cfg
     batch = make_batch(c)
     fast = sample(model, batch, seed=3)
-    g = torch.Generator().manual_seed(3)
-    x = torch.randn((3, c.horizon, c.action_dim), generator=g)
+    x = torch.randn((3, c.horizon, c.action_dim), generator=gen(3))
     with torch.no_grad():
         for i in range(c.flow_steps):
             prefix, pmask, _ = model._prefix(batch)
@@ -221,10 +234,10 @@ def test_cached_prefix_sampler_matches_naive_euler():
 def test_tactile_encoder_uses_change_from_first_frame():
     """A constant offset over the window changes the absolute half only; the MLP input shows both halves."""
     cfg = make_cfg("foretac").model
-    enc = foretac.TactileEncoder(cfg)
+    enc = seeded(0, lambda: foretac.TactileEncoder(cfg))
     seen = {}
     enc.mlp[0].register_forward_hook(lambda m, inp, out: seen.update(x=inp[0]))
-    tac = torch.rand(1, cfg.tactile_history, 2, 7, 4)
+    tac = torch.rand(1, cfg.tactile_history, 2, 7, 4, generator=gen(1))
     enc(tac)
     x = seen["x"].view(2, cfg.tactile_history, 2, 7, 4)
     assert torch.equal(x[0], tac[0])
@@ -232,20 +245,24 @@ def test_tactile_encoder_uses_change_from_first_frame():
 
 
 def test_bidirectional_fusion_reads_unrefined_inputs():
-    """Eq. (3) and (4) both read the unrefined tokens: z_Tac,r depends on z_VL and z_VL,r on z_Tac."""
+    """Eq. (3) z_Tac,r = CrossAttn(Q=z_Tac, K=V=z_VL) and Eq. (4) z_VL,r = CrossAttn(Q=z_VL, K=V=z_Tac) both
+    read the *unrefined* tokens: each output equals its cross-attention block applied to the raw inputs,
+    which a sequential fusion (one direction fed the other's refined tokens) does not give."""
     cfg = make_cfg("foretac").model
-    torch.manual_seed(0)
-    fusion = foretac.BidirectionalFusion(cfg, bidirectional=True)
-    z_vl, z_tac = torch.randn(2, 6, cfg.width), torch.randn(2, 3, cfg.width)
-    mask = torch.ones(2, 6, dtype=torch.bool)
+    fusion = seeded(0, lambda: foretac.BidirectionalFusion(cfg, bidirectional=True))
+    g = gen(1)
+    z_vl, z_tac = torch.randn(2, 6, cfg.width, generator=g), torch.randn(2, 3, cfg.width, generator=g)
+    mask = torch.tensor([[True] * 6, [True] * 4 + [False] * 2])  # the second sample has 2 padded tokens
     vl_r, tac_r = fusion(z_vl, mask, z_tac)
-    vl_r2, tac_r2 = fusion(torch.randn_like(z_vl), mask, z_tac)
+    assert torch.equal(tac_r, fusion.tac_from_vl(z_tac, z_vl, mask))  # Eq. (3)
+    assert torch.equal(vl_r, fusion.vl_from_tac(z_vl, z_tac))  # Eq. (4)
+    # each direction reads the other modality
+    vl_r2, tac_r2 = fusion(torch.randn(z_vl.shape, generator=g), mask, z_tac)
     assert not torch.allclose(tac_r, tac_r2)
-    vl_r3, _ = fusion(z_vl, mask, torch.randn_like(z_tac))
+    vl_r3, _ = fusion(z_vl, mask, torch.randn(z_tac.shape, generator=g))
     assert not torch.allclose(vl_r, vl_r3)
-    assert torch.allclose(vl_r, fusion.vl_from_tac(z_vl, z_tac))
-    single = foretac.BidirectionalFusion(cfg, bidirectional=False)
-    assert torch.equal(single(z_vl, mask, z_tac)[1], z_tac)
+    single = seeded(0, lambda: foretac.BidirectionalFusion(cfg, bidirectional=False))
+    assert single.tac_from_vl is None and torch.equal(single(z_vl, mask, z_tac)[1], z_tac)
 
 
 def test_tokenizer_handles_unknown_words_and_is_stable():
@@ -258,7 +275,7 @@ def test_tokenizer_handles_unknown_words_and_is_stable():
 
 def test_state_discretized_into_256_bins():
     cfg = make_cfg().model
-    bb = foretac.VLBackbone(cfg)
+    bb = seeded(0, lambda: foretac.VLBackbone(cfg))
     bins = bb.discretize_state(torch.tensor([[-1.0, -0.999, 0.0, 0.999, 1.0, 5.0, -5.0]]))
     assert bins.tolist() == [[0, 0, 128, 255, 255, 255, 0]]
 
@@ -269,7 +286,7 @@ def test_overfit_one_batch():
     batch = make_batch(model.cfg, B=4)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
     first = None
-    g = torch.Generator().manual_seed(0)
+    g = gen(0)
     for step in range(250):
         loss, _ = model.loss(batch, 0.9, generator=g)
         first = first if first is not None else loss.item()
@@ -290,7 +307,7 @@ def test_sampler_reproduces_toy_target():
                           -0.5 + 0.0 * tt.expand(-1, c.action_dim)])  # [2, H, A]
     batch["actions"] = target
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
-    g = torch.Generator().manual_seed(0)
+    g = gen(0)
     big = {k: (v.repeat(16, *[1] * (v.dim() - 1)) if torch.is_tensor(v) else v * 16) for k, v in batch.items()}
     for _ in range(400):
         loss, _ = model.loss(big, 0.9, generator=g)
@@ -347,13 +364,13 @@ def test_load_init_rejects_incompatible_backbone():
 # ---------------------------------------------------------------------------------------------
 def test_checkpoint_round_trip(tmp_path):
     cfg = make_cfg("gate")
-    torch.manual_seed(0)
-    model = foretac.ForeTacVLA(cfg)
+    model = make_model("gate")
     norm = {"state_q01": torch.zeros(7), "state_q99": torch.ones(7)}
     path = tmp_path / "ck.pt"
     foretac.save_checkpoint(path, model, cfg, norm, step=12)
     loaded, cfg2, ck = foretac.load_checkpoint(path)
     assert cfg2 == cfg and ck["step"] == 12 and torch.equal(ck["normalizer"]["state_q99"], torch.ones(7))
+    assert ck["format"] == foretac.CHECKPOINT_FORMAT and foretac.checkpoint_config(foretac.read_checkpoint(path)) == cfg
     batch = make_batch(cfg.model)
     assert torch.equal(sample(model, batch), sample(loaded, batch))
     assert not list(tmp_path.glob("*.tmp"))
@@ -366,6 +383,9 @@ def test_checkpoint_errors(tmp_path):
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(UserError, match="corrupted"):
         foretac.read_checkpoint(bad)
+    torch.save({"weights": torch.zeros(1)}, tmp_path / "foreign.pt")  # a torch file, not ours
+    with pytest.raises(UserError, match="not a foretac checkpoint"):
+        foretac.read_checkpoint(tmp_path / "foreign.pt")
     # weights of one variant under another variant's config
     cfg = make_cfg("foretac")
     foretac.save_checkpoint(tmp_path / "a.pt", make_model("vla"), cfg, {}, step=0)
@@ -378,70 +398,83 @@ def test_checkpoint_errors(tmp_path):
         foretac.load_checkpoint(tmp_path / "b.pt")
 
 
-def test_checkpoint_from_before_stem_channels_rebuilds_the_old_stem(tmp_path):
-    """A config without `stem_channels` was written when the conv stem had 16/32/64 channels."""
-    cfg = make_cfg("vla", "model.vision_stem=conv", "model.stem_channels=[16, 32, 64]")
-    model = make_model("vla", "model.vision_stem=conv", "model.stem_channels=[16, 32, 64]")
+def test_checkpoint_of_another_format_is_refused(tmp_path):
+    """A checkpoint whose format differs from CHECKPOINT_FORMAT is a UserError that says to retrain."""
+    cfg = make_cfg("vla")
     path = tmp_path / "old.pt"
-    foretac.save_checkpoint(path, model, cfg, {}, step=3)
+    foretac.save_checkpoint(path, make_model("vla"), cfg, {}, step=3)
     ck = torch.load(path, weights_only=True)
-    del ck["config"]["model"]["stem_channels"]
+    ck["format"] = foretac.CHECKPOINT_FORMAT - 1
     torch.save(ck, path)
-    loaded, cfg2, _ = foretac.load_checkpoint(path)
-    assert cfg2.model.stem_channels == (16, 32, 64)
-    batch = make_batch(cfg.model)
-    assert torch.equal(sample(model, batch), sample(loaded, batch))
+    for read in (foretac.read_checkpoint, foretac.load_checkpoint):
+        with pytest.raises(UserError, match=f"has format {ck['format']} .*retrain the model with this code"):
+            read(path)
 
 
 def test_config_errors_name_the_key(tmp_path):
     with pytest.raises(UserError, match="model.widht"):
-        foretac.load_config(SMOKE, ["model.widht=3"])
+        load_config(SMOKE, ["model.widht=3"])
     with pytest.raises(UserError, match="model.width"):
-        foretac.load_config(SMOKE, ["model.width=wide"])
+        load_config(SMOKE, ["model.width=wide"])
     with pytest.raises(UserError, match="variant"):
-        foretac.load_config(SMOKE, ["model.variant=magic"])
+        load_config(SMOKE, ["model.variant=magic"])
     with pytest.raises(UserError, match="patch_size"):
-        foretac.load_config(SMOKE, ["model.patch_size=5"])
+        load_config(SMOKE, ["model.patch_size=5"])
     with pytest.raises(UserError, match="multiple of 16"):  # four stride-2 convolutions need patch 16k
-        foretac.load_config(SMOKE, ["model.patch_size=8", "model.image_size=64", "model.stem_channels=[4, 4, 4, 4]"])
+        load_config(SMOKE, ["model.patch_size=8", "model.image_size=64", "model.stem_channels=[4, 4, 4, 4]"])
     with pytest.raises(UserError, match="stem_channels"):
-        foretac.load_config(SMOKE, ["model.stem_channels=[]"])
+        load_config(SMOKE, ["model.stem_channels=[]"])
     p = tmp_path / "c.yaml"
     p.write_text("trian:\n  steps: 3\n")
     with pytest.raises(UserError, match="trian"):
-        foretac.load_config(p)
+        load_config(p)
     with pytest.raises(UserError, match="does not exist"):
-        foretac.load_config(tmp_path / "missing.yaml")
-    cfg = foretac.load_config(SMOKE, ["train.steps=7", "model.forecast_offsets=[1, 2]"])
+        load_config(tmp_path / "missing.yaml")
+    cfg = load_config(SMOKE, ["train.steps=7", "model.forecast_offsets=[1, 2]"])
     assert cfg.train.steps == 7 and cfg.model.forecast_offsets == (1, 2)
 
 
 def test_default_config_file_matches_dataclass_defaults():
     """configs/default.yaml documents the defaults; it must not drift from the dataclasses."""
-    assert foretac.load_config(SMOKE.parent / "default.yaml") == foretac.Config()
+    assert load_config(SMOKE.parent / "default.yaml") == Config()
+
+
+def test_config_module_imports_only_the_standard_library_and_common():
+    """config.py stays torch- and numpy-free, so `cli.py --help` and the simulator do not load the model."""
+    tree = ast.parse(Path(config.__file__).read_text())
+    names = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    names |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+    assert names - {"__future__", "common"} <= set(sys.stdlib_module_names), names
+
+
+def test_variant_names_are_the_shared_list():
+    """ModelConfig.variant is typed with common.Variant: every shared name builds, any other is refused."""
+    assert [make_cfg(v).model.variant for v in VARIANTS] == list(VARIANTS)
+    with pytest.raises(UserError, match="allowed values"):
+        make_cfg("magic")
 
 
 def test_bad_observation_shapes_raise():
     model = make_model("foretac").eval()
     batch = make_batch(model.cfg)
     with pytest.raises(ValueError, match="tactile"):
-        model.sample_actions(dict(batch, tactile=batch["tactile"][:, :3]))
+        model.sample_actions(dict(batch, tactile=batch["tactile"][:, :3]), generator=gen(0))
     with pytest.raises(ValueError, match="images"):
-        model.sample_actions(dict(batch, images=batch["images"].float()))
+        model.sample_actions(dict(batch, images=batch["images"].float()), generator=gen(0))
 
 
 # ---------------------------------------------------------------------------------------------
 def test_random_shift_translates_each_view_within_the_pad():
     """Every view is its input moved by one integer (dy, dx) in [-pad, pad]², edges repeated; values untouched."""
-    B, V, C, H, W, pad = 4, 2, 3, 12, 12, 2
-    img = torch.randint(0, 256, (B, V, C, H, W), dtype=torch.uint8, generator=torch.Generator().manual_seed(1))
-    out = foretac.random_shift(img, pad, torch.Generator().manual_seed(2))
+    B, V, C, Hi, Wi, pad = 4, 2, 3, 12, 12, 2
+    img = torch.randint(0, 256, (B, V, C, Hi, Wi), dtype=torch.uint8, generator=gen(1))
+    out = foretac.random_shift(img, pad, gen(2))
     assert out.dtype == torch.uint8 and out.shape == img.shape
     offsets = set()
     for b in range(B):
         for v in range(V):
             found = [(dy, dx) for dy in range(-pad, pad + 1) for dx in range(-pad, pad + 1)
-                     if torch.equal(out[b, v], img[b, v][:, (torch.arange(H) + dy).clamp(0, H - 1)][:, :, (torch.arange(W) + dx).clamp(0, W - 1)])]
+                     if torch.equal(out[b, v], img[b, v][:, (torch.arange(Hi) + dy).clamp(0, Hi - 1)][:, :, (torch.arange(Wi) + dx).clamp(0, Wi - 1)])]
             assert len(found) == 1, (b, v)
             offsets.add(found[0])
     assert len(offsets) > 1  # the views get different offsets
@@ -465,28 +498,35 @@ def test_image_shift_only_in_training():
 
 @pytest.mark.parametrize("stem", ["conv", "conv4", "patch"])
 def test_vision_stem_tokens_see_their_own_patch(stem):
-    """One token per patch and view; changing one corner patch moves that corner's token most."""
+    """One token per patch and view, in row-major order; changing one patch changes its own token and
+    only the tokens whose receptive field reaches it, never the other view.
+
+    A conv stem of n stride-2 3×3 convolutions (padding 1) gives token (r, c) the pixels from
+    2^n − 1 above / left of its patch to its patch's end, so a change in patch (0, 2) reaches tokens
+    (0..1, 2..3); the linear patch embedding sees its own patch only.
+    """
     extra = ["model.stem_channels=[4, 8, 8, 16]"] if stem == "conv4" else []
-    cfg = make_cfg("vla", f"model.vision_stem={stem.rstrip('4')}", *extra).model
-    torch.manual_seed(0)
-    enc = foretac.VisionEncoder(cfg).eval()
+    cfg = make_cfg("vla", f"model.vision_stem={stem.rstrip('4')}", "model.image_size=64", *extra).model
+    enc = seeded(0, lambda: foretac.VisionEncoder(cfg).eval())
     enc.blocks = torch.nn.ModuleList()  # the stem and embeddings only, before attention mixes tokens
-    img = torch.randint(0, 256, (1, cfg.n_cams, 3, cfg.image_size, cfg.image_size), dtype=torch.uint8)
-    n = (cfg.image_size // cfg.patch_size) ** 2
+    img = torch.randint(0, 256, (1, cfg.n_cams, 3, cfg.image_size, cfg.image_size), dtype=torch.uint8,
+                        generator=gen(1))
+    p, side = cfg.patch_size, cfg.image_size // cfg.patch_size  # 16-pixel patches, 4 × 4 per view
     z = enc(img)
-    assert z.shape == (1, cfg.n_cams * n, cfg.width)
+    assert z.shape == (1, cfg.n_cams * side ** 2, cfg.width)
     img2 = img.clone()
-    img2[0, 0, :, :cfg.patch_size, :cfg.patch_size] = 255 - img2[0, 0, :, :cfg.patch_size, :cfg.patch_size]
+    img2[0, 0, :, :p, 2 * p:3 * p] = 255 - img2[0, 0, :, :p, 2 * p:3 * p]  # patch (row 0, column 2)
     d = (enc(img2) - z).norm(dim=-1)[0]  # [V·P]
-    assert d.argmax() == 0 and d[n:].max() == 0  # the other view is untouched
+    changed = {i for i in range(len(d)) if d[i] > 0}
+    reach = {2} if stem == "patch" else {r * side + c for r in (0, 1) for c in (2, 3)}
+    assert 2 in changed and changed <= reach, sorted(changed)  # nothing of view 1 (tokens ≥ side²)
 
 
 @pytest.mark.parametrize("encoding", ["linear", "bins", "bins+linear"])
 def test_state_within_one_bin_reaches_the_prefix_only_with_a_linear_state_encoding(encoding):
     """Two states in the same 256-bin cell differ in z_VL only through the continuous part."""
     cfg = make_cfg("vla", f"model.state_encoding={encoding}").model
-    torch.manual_seed(0)
-    bb = foretac.VLBackbone(cfg).eval()
+    bb = seeded(0, lambda: foretac.VLBackbone(cfg).eval())
     assert (bb.state_emb is not None) == ("bins" in encoding)
     images = torch.zeros(1, cfg.n_cams, 3, cfg.image_size, cfg.image_size, dtype=torch.uint8)
     s = torch.full((1, cfg.state_dim), 0.09)

@@ -1,7 +1,9 @@
-"""Tests of training, checkpoints, resume, DDP and the rollout helpers in pipeline.py, on synthetic
-episodes in the real file format (tests/fakes.py), so they do not need the simulator.
+"""Tests of training (train.py), closed-loop evaluation (evaluate.py) and the multi-stage jobs
+(pipeline.py): learning, checkpoints, exact resume, NaN stop, LoRA init, DDP, the policy, rollouts,
+bench and demo. On synthetic episodes in the real file format (synthetic.py) and a tiny line env, so
+that only the tests marked slow need the simulator or spawn processes.
 
-Run: python -m pytest -q tests/test_pipeline.py
+Run: python -m pytest -q tests/test_pipeline.py   (add -m "not slow" for the fast loop)
 """
 from __future__ import annotations
 
@@ -16,26 +18,27 @@ import numpy as np
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
-import cli  # noqa: E402
-import data  # noqa: E402
-import fakes  # noqa: E402
-import foretac  # noqa: E402
-import pipeline  # noqa: E402
-from common import UserError  # noqa: E402
+import collect
+import data
+import evaluate
+import foretac
+import pipeline
+import synthetic
+import train
+from common import UserError
+from config import Config, EvalConfig, TrainConfig, load_config
 
+ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.yaml"
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
-    return fakes.make_dataset(tmp_path_factory.mktemp("data") / "demos", episodes_per_task=3, steps=30)
+    return synthetic.make_dataset(tmp_path_factory.mktemp("data") / "demos", episodes_per_task=3, steps=30)
 
 
-def smoke_cfg(*overrides: str) -> foretac.Config:
-    return foretac.load_config(SMOKE, ["train.val_fraction=0.34", *overrides])
+def smoke_cfg(*overrides: str) -> Config:
+    return load_config(SMOKE, ["train.val_fraction=0.34", *overrides])
 
 
 def weights(path: Path) -> dict:
@@ -43,23 +46,25 @@ def weights(path: Path) -> dict:
 
 
 def test_lr_schedule_warmup_then_cosine():
-    tc = foretac.TrainConfig(steps=100, warmup_steps=10, lr=1.0, min_lr_ratio=0.1)
-    lrs = [pipeline.lr_at(s, tc) for s in range(100)]
+    tc = TrainConfig(steps=100, warmup_steps=10, lr=1.0, min_lr_ratio=0.1)
+    lrs = [train.lr_at(s, tc) for s in range(100)]
     assert lrs[0] == pytest.approx(0.1) and lrs[9] == pytest.approx(1.0)
     assert all(a >= b for a, b in zip(lrs[10:], lrs[11:]))
-    assert pipeline.lr_at(100, tc) == pytest.approx(0.1)
-    short = foretac.TrainConfig(steps=30, warmup_steps=200, lr=1.0)
-    assert pipeline.lr_at(2, short) == pytest.approx(1.0)  # warmup capped at a tenth of the run
+    assert train.lr_at(100, tc) == pytest.approx(0.1)
+    short = TrainConfig(steps=30, warmup_steps=200, lr=1.0)
+    assert train.lr_at(2, short) == pytest.approx(1.0)  # warmup capped at a tenth of the run
 
 
 def test_train_writes_checkpoints_logs_and_learns(dataset, tmp_path):
     out = tmp_path / "run"
-    s = pipeline.train(dataset, out, smoke_cfg("train.steps=60", "train.lr=3e-3", "train.val_every=30"), progress=False)
+    s = train.train(dataset, out, smoke_cfg("train.steps=60", "train.lr=3e-3", "train.val_every=30"), progress=False)
     assert s["step"] == 60 and (out / "last.pt").is_file() and (out / "best.pt").is_file()
     log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     train_rows = [r for r in log if "loss" in r]
     assert train_rows[-1]["loss"] < 0.7 * train_rows[0]["loss"]
     assert any("val_forecast_mae" in r for r in log)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["step"] == 60 and summary["variant"] == "foretac" and summary["val_episodes"] == 4
     ck = foretac.read_checkpoint(out / "last.pt")
     assert ck["step"] == 60 and ck["config"]["model"]["variant"] == "foretac"
     norm = data.Normalizer.from_state_dict(ck["normalizer"])
@@ -69,30 +74,30 @@ def test_train_writes_checkpoints_logs_and_learns(dataset, tmp_path):
     # a second run into the same folder without --resume is refused and changes nothing
     before = (out / "last.pt").read_bytes()
     with pytest.raises(UserError, match="already holds a run"):
-        pipeline.train(dataset, out, smoke_cfg("train.steps=60"), progress=False)
+        train.train(dataset, out, smoke_cfg("train.steps=60"), progress=False)
     assert (out / "last.pt").read_bytes() == before
 
 
 def test_resume_gives_the_same_weights(dataset, tmp_path):
     cfg = smoke_cfg("train.steps=16", "train.ckpt_every=4", "train.val_every=8")
-    pipeline.train(dataset, tmp_path / "a", cfg, progress=False)
-    pipeline.train(dataset, tmp_path / "b", cfg, stop_at=8, progress=False)
+    train.train(dataset, tmp_path / "a", cfg, progress=False)
+    train.train(dataset, tmp_path / "b", cfg, stop_at=8, progress=False)
     assert foretac.read_checkpoint(tmp_path / "b" / "last.pt")["step"] == 8
-    pipeline.train(dataset, tmp_path / "b", cfg, resume=True, progress=False)
+    train.train(dataset, tmp_path / "b", cfg, resume=True, progress=False)
     wa, wb = weights(tmp_path / "a" / "last.pt"), weights(tmp_path / "b" / "last.pt")
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
     # and a run that differs changes them (the comparison can fail)
-    pipeline.train(dataset, tmp_path / "c", smoke_cfg("train.steps=16", "train.seed=1"), progress=False)
+    train.train(dataset, tmp_path / "c", smoke_cfg("train.steps=16", "train.seed=1"), progress=False)
     wc = weights(tmp_path / "c" / "last.pt")
     assert not all(torch.equal(wa[k], wc[k]) for k in wa)
 
 
 def test_resume_refuses_a_different_config(dataset, tmp_path):
-    pipeline.train(dataset, tmp_path / "r", smoke_cfg("train.steps=4"), progress=False)
+    train.train(dataset, tmp_path / "r", smoke_cfg("train.steps=4"), progress=False)
     with pytest.raises(UserError, match="model.variant"):
-        pipeline.train(dataset, tmp_path / "r", smoke_cfg("train.steps=4", "model.variant=vla"), resume=True, progress=False)
+        train.train(dataset, tmp_path / "r", smoke_cfg("train.steps=4", "model.variant=vla"), resume=True, progress=False)
     with pytest.raises(UserError, match="does not exist"):
-        pipeline.train(dataset, tmp_path / "none", smoke_cfg(), resume=True, progress=False)
+        train.train(dataset, tmp_path / "none", smoke_cfg(), resume=True, progress=False)
 
 
 def poison_loss(monkeypatch, at_call: int, poison) -> None:
@@ -116,7 +121,7 @@ def assert_good_checkpoint_at(path: Path, step: int) -> None:
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(dataset, tmp_path, monkeypatch):
     poison_loss(monkeypatch, 7, lambda model, loss: loss * float("nan"))
     with pytest.raises(UserError, match="nan at step 6"):
-        pipeline.train(dataset, tmp_path / "n", smoke_cfg("train.steps=12", "train.ckpt_every=4"), progress=False)
+        train.train(dataset, tmp_path / "n", smoke_cfg("train.steps=12", "train.ckpt_every=4"), progress=False)
     assert_good_checkpoint_at(tmp_path / "n" / "last.pt", 4)
 
 
@@ -127,31 +132,33 @@ def test_nonfinite_gradients_stop_before_the_weights_change(dataset, tmp_path, m
 
     poison_loss(monkeypatch, 4, infinite_gradient)
     with pytest.raises(UserError, match="gradients became"):
-        pipeline.train(dataset, tmp_path / "g", smoke_cfg("train.steps=8", "train.ckpt_every=2"), progress=False)
+        train.train(dataset, tmp_path / "g", smoke_cfg("train.steps=8", "train.ckpt_every=2"), progress=False)
     assert_good_checkpoint_at(tmp_path / "g" / "last.pt", 2)
 
 
 def test_delta_actions_round_trip_through_dataset_and_policy(dataset, tmp_path, monkeypatch):
     files = data.metadata_files(data.read_metadata(dataset))
-    norm = data.delta_chunk_stats(files, 8, pipeline.JOINTS)
-    ds = data.EpisodeDataset(files, norm, horizon=8, delta_dims=pipeline.JOINTS, cache_dir=tmp_path / "c")
+    cfg = smoke_cfg("model.delta_actions=true")
+    H = cfg.model.horizon
+    ds = train.make_dataset(files, cfg.model, cache_dir=tmp_path / "c")
+    assert ds.delta_dims == data.JOINTS
     rows = np.array([0, 5, 29, 31, 60])
     b = ds.get_batch(rows)
-    raw = norm.unnormalize_actions(b["actions"].numpy())  # [B, L, A], joints relative to the state at t
+    raw = ds.normalizer.unnormalize_actions(b["actions"].numpy())  # [B, H, A], joints relative to the state at t
     ep, t = ds.locate(rows)
     for i, (e, tt) in enumerate(zip(ep, t)):
         epd = data.load_episode(files[e])
         T = len(epd["state"])
-        want = epd["actions"][np.minimum(np.arange(tt, tt + 8), T - 1)].copy()
+        want = epd["actions"][np.minimum(np.arange(tt, tt + H), T - 1)].copy()
         want[:, :6] -= epd["state"][tt, :6]
         assert np.allclose(raw[i], want, atol=1e-4)
     item = ds[int(rows[2])]
     assert torch.allclose(item["actions"], b["actions"][2])
     ds.close()
     # the policy adds the current joints back
-    pipeline.train(dataset, tmp_path / "d", smoke_cfg("train.steps=2", "model.delta_actions=true"), progress=False)
-    policy = pipeline.Policy.from_checkpoint(tmp_path / "d" / "last.pt", torch.device("cpu"), replan=2)
-    zero = torch.from_numpy(policy.normalizer.normalize_actions(np.zeros((1, 8, 7), np.float32)))
+    train.train(dataset, tmp_path / "d", smoke_cfg("train.steps=2", "model.delta_actions=true"), progress=False)
+    policy = evaluate.Policy.from_checkpoint(tmp_path / "d" / "last.pt", torch.device("cpu"), replan=2)
+    zero = torch.from_numpy(policy.normalizer.normalize_actions(np.zeros((1, H, 7), np.float32)))
     monkeypatch.setattr(policy.model, "sample_with_forecast", lambda batch, generator=None: (zero, None))
     q = np.arange(7, dtype=np.float32) / 10
     obs = {"images": np.zeros((2, 3, 32, 32), np.uint8), "state": q, "tactile": np.zeros((2, 7, 4), np.float32),
@@ -159,15 +166,43 @@ def test_delta_actions_round_trip_through_dataset_and_policy(dataset, tmp_path, 
     assert np.allclose(policy.act(obs)[:6], q[:6], atol=1e-4)
 
 
+def test_make_dataset_statistics_follow_the_model(dataset, tmp_path):
+    """Absolute actions: statistics of the action rows; delta actions: of the delta chunks; a given
+    normalizer is used as it is."""
+    files = data.metadata_files(data.read_metadata(dataset))
+    plain = train.make_dataset(files, smoke_cfg("model.delta_actions=false").model, cache_dir=tmp_path / "c")
+    delta = train.make_dataset(files, smoke_cfg("model.delta_actions=true").model, cache_dir=tmp_path / "c")
+    assert plain.delta_dims == 0 and delta.delta_dims == data.JOINTS
+    ref = data.Normalizer.from_episodes(files)
+    assert np.array_equal(plain.normalizer.action_q01, ref.action_q01)
+    assert not np.allclose(delta.normalizer.action_q01, ref.action_q01)
+    given = train.make_dataset(files[:2], smoke_cfg().model, normalizer=ref, cache_dir=tmp_path / "c")
+    assert given.normalizer is ref and given.n_episodes == 2
+    for d in (plain, delta, given):
+        d.close()
+
+
+def test_synthetic_batch_is_seeded_and_trains():
+    cfg = smoke_cfg()
+    a, b, c = (synthetic.synthetic_batch(cfg.model, 3, seed=s) for s in (0, 0, 1))
+    assert all(torch.equal(a[k], b[k]) for k in a if torch.is_tensor(a[k]))
+    assert not torch.equal(a["tactile"], c["tactile"])
+    assert a["images"].shape == (3, cfg.model.n_cams, 3, 32, 32) and a["actions"].shape == (3, cfg.model.horizon, 7)
+    torch.manual_seed(0)
+    model = foretac.ForeTacVLA(cfg)
+    loss, _ = model.loss(a, 0.9, generator=torch.Generator().manual_seed(0))
+    assert torch.isfinite(loss)
+
+
 def test_lora_needs_an_init_checkpoint(dataset, tmp_path):
     with pytest.raises(UserError, match="train.init"):
-        pipeline.train(dataset, tmp_path / "l", smoke_cfg("model.lora_rank=2"), progress=False)
+        train.train(dataset, tmp_path / "l", smoke_cfg("model.lora_rank=2"), progress=False)
 
 
 def test_lora_init_from_checkpoint(dataset, tmp_path):
-    pipeline.train(dataset, tmp_path / "base", smoke_cfg("train.steps=4", "model.variant=vla"), progress=False)
+    train.train(dataset, tmp_path / "base", smoke_cfg("train.steps=4", "model.variant=vla"), progress=False)
     cfg = smoke_cfg("train.steps=4", f"train.init={tmp_path / 'base' / 'last.pt'}", "model.lora_rank=2")
-    pipeline.train(dataset, tmp_path / "lora", cfg, progress=False)
+    train.train(dataset, tmp_path / "lora", cfg, progress=False)
     base, tuned = weights(tmp_path / "base" / "last.pt"), weights(tmp_path / "lora" / "last.pt")
     frozen = [k for k in base if k.startswith("backbone.")]
     assert frozen and all(torch.equal(base[k], tuned[k]) for k in frozen)
@@ -180,8 +215,9 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_ddp_two_cpu_processes(tmp_path):
-    dataset = fakes.make_dataset(tmp_path / "demos", episodes_per_task=3, steps=30)  # no cache yet: ranks must not race
+    dataset = synthetic.make_dataset(tmp_path / "demos", episodes_per_task=3, steps=30)  # no cache yet: ranks must not race
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MASTER_ADDR": "127.0.0.1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
@@ -196,8 +232,8 @@ def test_ddp_two_cpu_processes(tmp_path):
     assert summary["world_size"] == 2 and summary["global_batch"] == 8  # two ranks of batch 4
     # train() ends by checking that both ranks hold identical weights (it raises otherwise), so a
     # run without gradient all-reduce would have failed above; the weights also moved from init:
-    torch.manual_seed(foretac.load_config(SMOKE).train.seed)
-    init = foretac.ForeTacVLA(foretac.load_config(SMOKE)).state_dict()
+    torch.manual_seed(load_config(SMOKE).train.seed)  # as train() does before building the model
+    init = foretac.ForeTacVLA(load_config(SMOKE)).state_dict()
     assert any(not torch.equal(init[k], v) for k, v in ck["model"].items())
     model, _, _ = foretac.load_checkpoint(out / "last.pt")
     assert model.cfg.variant == "foretac"
@@ -207,9 +243,9 @@ def test_ddp_two_cpu_processes(tmp_path):
 # rollout helpers
 # ---------------------------------------------------------------------------------------------
 def test_wilson_interval_known_values():
-    lo, hi = pipeline.wilson(19, 20)
+    lo, hi = evaluate.wilson(19, 20)
     assert lo == pytest.approx(0.7639, abs=1e-3) and hi == pytest.approx(0.9911, abs=1e-3)
-    assert pipeline.wilson(0, 20)[0] == 0.0 and pipeline.wilson(20, 20)[1] == 1.0
+    assert evaluate.wilson(0, 20)[0] == 0.0 and evaluate.wilson(20, 20)[1] == 1.0
 
 
 def test_forecast_errors_compare_against_the_right_future_frames():
@@ -219,10 +255,10 @@ def test_forecast_errors_compare_against_the_right_future_frames():
     offsets = (5, 10, 15, 20)
     exact = np.stack([tactile[3 + o] for o in offsets])
     off_by = exact + 0.01
-    errs = pipeline.forecast_errors([(3, exact), (4, off_by), (25, exact)], tactile, offsets)
+    errs = evaluate.forecast_errors([(3, exact), (4, off_by), (25, exact)], tactile, offsets)
     assert errs.shape == (2, 4)  # t=25 has targets past the end
     assert np.allclose(errs[0], 0) and np.allclose(errs[1], 0.0, atol=1e-6)  # t=4 truth is t=3 truth + 0.01
-    errs = pipeline.forecast_errors([(3, off_by)], tactile, offsets)
+    errs = evaluate.forecast_errors([(3, off_by)], tactile, offsets)
     assert np.allclose(errs, 0.01, atol=1e-6)
 
 
@@ -250,27 +286,40 @@ class _LineEnv:
 
 
 def test_policy_and_evaluate_resume(dataset, tmp_path):
-    pipeline.train(dataset, tmp_path / "p", smoke_cfg("train.steps=4"), progress=False)
+    train.train(dataset, tmp_path / "p", smoke_cfg("train.steps=4"), progress=False)
     ck = tmp_path / "p" / "last.pt"
-    policy = pipeline.Policy.from_checkpoint(ck, torch.device("cpu"), replan=3)
+    policy = evaluate.Policy.from_checkpoint(ck, torch.device("cpu"), replan=3)
     env = _LineEnv()
     obs, _ = env.reset()
     acts = [policy.act(obs) for _ in range(7)]
     assert len(policy.forecasts) == 3 and all(a.shape == (7,) for a in acts)  # queried at steps 0, 3, 6
     assert len(policy.history) == 10 and all(np.array_equal(h, obs["tactile"]) for h in policy.history)
-    out = tmp_path / "ev"
-    res = pipeline.evaluate(ck, ["peg", "chip"], 2, out, make_env=lambda task: _LineEnv(), progress=False, replan=5)
+    out, gifs = tmp_path / "ev", tmp_path / "gifs"
+    res = evaluate.evaluate(ck, ["peg", "chip"], 2, out, make_env=lambda task: _LineEnv(), progress=False, replan=5,
+                            record_dir=gifs)
     lines = (out / "episodes.jsonl").read_text().splitlines()
     assert len(lines) == 4 and res["average"]["trials"] == 4
+    assert all(json.loads(x)["seed"] >= EvalConfig().seed for x in lines)
     assert json.loads((out / "results.json").read_text()) == res
+    lo, hi = res["average"]["ci95"]
+    assert 0 <= lo <= res["average"]["rate"] <= hi <= 1
+    from PIL import Image
+
+    assert sorted(p.name for p in gifs.iterdir()) == sorted(f"{t}_{json.loads(x)['seed']}_fail.gif"
+                                                            for t, x in zip(["peg"] * 2 + ["chip"] * 2, lines))
+    with Image.open(next(gifs.iterdir())) as gif:
+        assert gif.n_frames == len(range(0, 30 + 1, 3))  # reset + 30 steps, every third frame
     assert len(res["forecast_mae_rollout"]["per_horizon"]) == 4
     held = res["forecast_mae_heldout"]  # on the checkpoint's validation episodes
     assert held["episodes"] == 4 and held["windows"] == 4 * (30 - 20) and 0 < held["mean"] < 1
     # a rerun resumes: nothing is rolled out again
-    res2 = pipeline.evaluate(ck, ["peg", "chip"], 2, out, make_env=lambda task: 1 / 0, progress=False, replan=5)
+    res2 = evaluate.evaluate(ck, ["peg", "chip"], 2, out, make_env=lambda task: 1 / 0, progress=False, replan=5)
     assert res2 == res and len((out / "episodes.jsonl").read_text().splitlines()) == 4
-    table = pipeline.format_table([res])
-    assert "peg" in table and "forecast MAE" in table
+    table = evaluate.results_table([res]).splitlines()
+    assert table[0].split() == ["variant", "condition", "peg", "chip", "average"]
+    assert table[2].split() == ["foretac", "normal", "0/2", "0/2", "0.0%"]  # the line env never succeeds
+    assert table[3].split()[-2:] == ["[0,", "49]"]  # Wilson interval of 0/4
+    assert len(table) == 6 and all("forecast MAE on" in line for line in table[4:])
 
 
 def test_bench_trains_evaluates_and_reuses_finished_runs(dataset, tmp_path):
@@ -286,18 +335,18 @@ def test_bench_trains_evaluates_and_reuses_finished_runs(dataset, tmp_path):
 
 
 def test_eval_seeds_never_overlap_collection_seeds(dataset, tmp_path):
-    top_collect = data.attempt_seed(999, "wipe", data.ATTEMPTS_PER_TASK - 1)
-    assert pipeline.eval_seed(foretac.EvalConfig().seed, 0, 0) > top_collect
+    top_collect = collect.attempt_seed(999, "wipe", collect.ATTEMPTS_PER_TASK - 1)
+    assert evaluate.eval_seed(EvalConfig().seed, 0, 0) > top_collect
     # and a --seed that hits the training data's seeds is refused
-    pipeline.train(dataset, tmp_path / "s", smoke_cfg("train.steps=2"), progress=False)
+    train.train(dataset, tmp_path / "s", smoke_cfg("train.steps=2"), progress=False)
     with pytest.raises(UserError, match="used to collect the training data"):
-        pipeline.evaluate(tmp_path / "s" / "last.pt", ["peg"], 2, tmp_path / "ev", seed=1000,
+        evaluate.evaluate(tmp_path / "s" / "last.pt", ["peg"], 2, tmp_path / "ev", seed=1000,
                           make_env=lambda task: _LineEnv(), progress=False)
 
 
 def test_policy_keeps_tactile_history_and_executes_the_chunk_in_order(dataset, tmp_path, monkeypatch):
-    pipeline.train(dataset, tmp_path / "p", smoke_cfg("train.steps=2"), progress=False)
-    policy = pipeline.Policy.from_checkpoint(tmp_path / "p" / "last.pt", torch.device("cpu"), replan=3)
+    train.train(dataset, tmp_path / "p", smoke_cfg("train.steps=2"), progress=False)
+    policy = evaluate.Policy.from_checkpoint(tmp_path / "p" / "last.pt", torch.device("cpu"), replan=3)
     K, H = policy.model.cfg.tactile_history, policy.model.cfg.horizon
     seen = []
 
@@ -319,47 +368,18 @@ def test_policy_keeps_tactile_history_and_executes_the_chunk_in_order(dataset, t
     assert np.array_equal(hist, want)
     assert [t for t, _ in policy.forecasts] == [0, 3, 6]
     with pytest.raises(UserError, match="replan"):
-        pipeline.Policy(policy.model, policy.normalizer, H + 1, torch.device("cpu"))
+        evaluate.Policy(policy.model, policy.normalizer, H + 1, torch.device("cpu"))
 
 
-# ---------------------------------------------------------------------------------------------
-# CLI errors: one sentence, exit 2, nothing written
-# ---------------------------------------------------------------------------------------------
-def test_cli_user_errors_exit_2(dataset, tmp_path, capsys):
-    assert cli.main(["train", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "o"), "--config", str(SMOKE)]) == 2
-    assert "does not exist" in capsys.readouterr().err
-    assert cli.main(["train", "--data", str(dataset), "--out", str(tmp_path / "o"), "--config", str(SMOKE),
-                     "--set", "model.widht=3"]) == 2
-    err = capsys.readouterr().err
-    assert "model.widht" in err and err.count("\n") == 1
-    assert cli.main(["eval", "--ckpt", str(tmp_path / "none.pt")]) == 2
-    assert cli.main(["eval", "--ckpt", str(tmp_path / "none.pt"), "--tasks", "juggle"]) == 2
-    assert not (tmp_path / "o").exists()
-
-
-def test_cli_corrupted_episode_is_named(dataset, tmp_path, capsys):
-    import shutil
-
-    broken = tmp_path / "broken"
-    shutil.copytree(dataset, broken, ignore=shutil.ignore_patterns(".cache"))
-    victim = sorted(broken.glob("*.npz"))[1]
-    victim.write_bytes(victim.read_bytes()[: 200])
-    assert cli.main(["train", "--data", str(broken), "--out", str(tmp_path / "o"), "--config", str(SMOKE)]) == 2
-    assert victim.name in capsys.readouterr().err
-    assert not (tmp_path / "o" / "last.pt").exists()
-
-
-def test_cli_variants_list_matches_model():
-    assert cli.VARIANTS == foretac.VARIANTS
-
-
-def test_optimizer_state_from_a_non_fused_run_resumes_on_the_fused_kernel():
-    """load_state_dict restores the saved groups' `fused` flag; resuming keeps this optimizer's kernel."""
-    cfg = foretac.load_config(SMOKE)
-    torch.manual_seed(0)
-    model = foretac.ForeTacVLA(cfg)
-    new = pipeline._make_optimizer(model, cfg.train)
-    old = torch.optim.AdamW([{"params": g["params"]} for g in new.param_groups], lr=1e-3)  # before fused AdamW
-    assert new.defaults["fused"] is True and old.param_groups[0]["fused"] is None
-    pipeline.load_optimizer_state(new, old.state_dict())
-    assert all(g["fused"] is True for g in new.param_groups)
+@pytest.mark.slow
+def test_demo_runs_every_stage_with_its_sim_settings(tmp_path):
+    """pipeline.demo on a tiny setting: the demo's sim settings reach collection and evaluation."""
+    settings = {"tasks": ("peg",), "episodes": 1, "steps": 2, "trials": 1,
+                "overrides": ["model.width=32", "model.expert_width=32", "model.n_heads=2", "train.batch_size=4",
+                              "train.warmup_steps=1", "train.val_every=2", "train.ckpt_every=2"]}
+    res = pipeline.demo(tmp_path, device="cpu", settings=settings, progress=False)
+    meta = json.loads((tmp_path / "data" / "meta.json").read_text())
+    assert meta["sim_config"]["pose_scale"] == pipeline.DEMO["sim"]["pose_scale"]
+    assert res["tasks"]["peg"]["trials"] == 1
+    ck = foretac.read_checkpoint(tmp_path / "foretac" / "last.pt")
+    assert json.loads(ck["extra"]["sim_config"])["pose_scale"] == pipeline.DEMO["sim"]["pose_scale"]

@@ -1,20 +1,16 @@
-"""Tests of the real-cell code without hardware: `pytest tests/test_robot.py -q` (a few seconds).
+"""Tests of the real-cell code (robot.py, robot_drivers.py, robot_tools.py) without hardware:
+`pytest tests/test_robot.py -q` (a few seconds; `-m "not slow"` skips the two that import torch).
 
-- The gripper client talks to `URCapServer`, a small server on 127.0.0.1 that speaks the Robotiq
-  URCap socket protocol (SET ... -> ack, GET VAR -> VAR value) in front of a simulated 2F-85.
-- The pads are read through the real `pyrobotiqtactile` package from `FakeTSF85`, which sits on
-  the master side of a pseudo-terminal, waits for the autosend command and streams framed packets.
-- The arm is `FakeUR`, an object with `ur_rtde`'s method names (RTDE itself needs a controller or
-  URSim), which records what it was sent and tracks each servoJ target.
+The parts are protocol peers from tests/robot_peers.py: the gripper client talks to a URCap-protocol
+server on loopback, the pads are read through the real `pyrobotiqtactile` package from a fake TSF-85
+on a pseudo-terminal, and the arm is an object with `ur_rtde`'s method names.
 """
 from __future__ import annotations
 
+import dataclasses
 import os
-import select
 import socket
-import threading
 import time
-import tty
 from pathlib import Path
 
 import numpy as np
@@ -23,302 +19,12 @@ import pytest
 pytest.importorskip("pyrobotiqtactile")
 pytest.importorskip("serial")
 
+import common  # noqa: E402
 import robot  # noqa: E402
+import robot_drivers  # noqa: E402
+import robot_tools  # noqa: E402
 from common import UserError  # noqa: E402
-
-
-# ---------------------------------------------------------------------------------------------
-# protocol peers and fakes
-# ---------------------------------------------------------------------------------------------
-class URCapServer:
-    """The Robotiq URCap socket protocol on loopback, backed by a simulated 2F-85.
-
-    The fingers travel the full stroke in stroke_s at SPE = 255; with `object_at` set, closing
-    stops there (OBJ = 2). close_on / silent_on: a request starting with that text closes the
-    connection / gets no answer. newline=False answers without line endings, as some URCaps do.
-    """
-
-    def __init__(self, object_at: int | None = None, close_on: str | None = None, silent_on: str | None = None,
-                 newline: bool = True, active: bool = False, activation_s: float = 0.05, stroke_s: float = 0.1):
-        self.object_at, self.close_on, self.silent_on, self.newline = object_at, close_on, silent_on, newline
-        self.activation_s, self.stroke_s = activation_s, stroke_s
-        self.reg = {"ACT": int(active), "GTO": int(active), "PRE": 0, "POS": 0, "SPE": 255, "FOR": 100,
-                    "STA": 3 if active else 0, "OBJ": 3, "FLT": 0, "ATR": 0}
-        self.requests: list[str] = []
-        self._t_act: float | None = None
-        self._t = time.monotonic()
-        self._pos = 0.0
-        self._lock = threading.Lock()
-        self.sock = socket.socket()
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.listen()
-        self.sock.settimeout(0.1)
-        self.port = self.sock.getsockname()[1]
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._serve, daemon=True)
-        self._thread.start()
-
-    def _update(self) -> None:
-        """Advance the simulated gripper to now."""
-        now = time.monotonic()
-        dt, self._t = now - self._t, now
-        r = self.reg
-        if r["ACT"] == 0:
-            r["STA"], self._t_act = 0, None
-            return
-        if r["STA"] != 3:
-            r["STA"] = 3 if now - self._t_act >= self.activation_s else 1
-            return
-        if not r["GTO"]:
-            return
-        target = float(r["PRE"])
-        if self.object_at is not None and target > self.object_at:
-            target = float(max(self.object_at, self._pos)) if self._pos <= self.object_at else target
-        step = 255.0 / self.stroke_s * max(r["SPE"], 1) / 255.0 * dt
-        self._pos += float(np.clip(target - self._pos, -step, step))
-        r["POS"] = int(round(self._pos))
-        if abs(self._pos - target) > 1e-9:
-            r["OBJ"] = 0
-        elif self.object_at is not None and r["PRE"] > self.object_at and r["POS"] == self.object_at:
-            r["OBJ"] = 2
-        else:
-            r["OBJ"] = 3
-
-    def _answer(self, line: str) -> str:
-        words = line.split()
-        with self._lock:
-            self._update()
-            if words[0] == "SET" and len(words) >= 3 and len(words) % 2 == 1:
-                for name, value in zip(words[1::2], words[2::2]):
-                    name = "PRE" if name == "POS" else name  # SET POS is the request; GET POS the measurement
-                    if name == "ACT" and int(value) == 1 and self.reg["ACT"] == 0:
-                        self._t_act = time.monotonic()
-                        self.reg["STA"] = 1
-                    if name == "PRE" and self.reg["OBJ"] != 0:
-                        self.reg["OBJ"] = 0
-                    self.reg[name] = int(value)
-                return "ack"
-            if words[0] == "GET" and len(words) == 2 and words[1] in self.reg:
-                return f"{words[1]} {self.reg[words[1]]}"
-            return "?"
-
-    def _serve(self) -> None:
-        while not self._stop.is_set():
-            try:
-                conn, _ = self.sock.accept()
-            except socket.timeout:
-                continue
-            threading.Thread(target=self._client, args=(conn,), daemon=True).start()
-
-    def _client(self, conn: socket.socket) -> None:
-        conn.settimeout(0.1)
-        buf = b""
-        with conn:
-            while not self._stop.is_set():
-                try:
-                    chunk = conn.recv(1024)
-                except socket.timeout:
-                    continue
-                if not chunk:
-                    return
-                buf += chunk
-                while b"\n" in buf:
-                    raw, buf = buf.split(b"\n", 1)
-                    line = raw.decode().strip()
-                    self.requests.append(line)
-                    if self.close_on and line.startswith(self.close_on):
-                        return
-                    if self.silent_on and line.startswith(self.silent_on):
-                        continue
-                    conn.sendall((self._answer(line) + ("\n" if self.newline else "")).encode())
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(1)
-        self.sock.close()
-
-
-class FakeTSF85:
-    """A TSF-85 on the master side of a pseudo-terminal, speaking the framing pyrobotiqtactile decodes.
-
-    Waits for the autosend command (0x9A, crc, 0x58|0x59, len=1, period_ms), then streams one packet
-    per period: header (0x9A, 0x00, 0x61, len) + per finger [0x10 | finger << 2, 28 big-endian uint16]
-    + [0x70 | finger << 2, uint64 timestamp]. `garble` inserts random bytes (start bytes included).
-    """
-
-    def __init__(self, maps: np.ndarray, seed: int = 0):
-        self.maps = np.asarray(maps, dtype=np.uint16)  # [2, 7, 4], finger id first
-        self.garble = False
-        self.streaming = True
-        self.period_ms: int | None = None
-        self.commands: list[tuple[int, bytes]] = []
-        self.rng = np.random.default_rng(seed)
-        self.master, self.slave = os.openpty()
-        tty.setraw(self.slave)
-        os.set_blocking(self.master, False)
-        self.port = os.ttyname(self.slave)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def packet(self, ticks: int) -> bytes:
-        body = bytearray()
-        for finger in range(2):
-            body.append(0x10 | (finger << 2))
-            body += self.maps[finger].astype(">u2").tobytes()  # row-major 7 x 4
-            body.append(0x70 | (finger << 2))
-            body += int(ticks).to_bytes(8, "big")
-        return bytes([0x9A, 0x00, 0x61, len(body)]) + bytes(body)
-
-    def _run(self) -> None:
-        inbox, ticks, next_t = b"", 0, time.monotonic()
-        while not self._stop.is_set():
-            if select.select([self.master], [], [], 0.001)[0]:
-                try:
-                    inbox += os.read(self.master, 256)
-                except OSError:
-                    return
-                while len(inbox) >= 4 and inbox[0] == 0x9A and len(inbox) >= 4 + inbox[3]:
-                    cmd, data, inbox = inbox[2], inbox[4:4 + inbox[3]], inbox[4 + inbox[3]:]
-                    self.commands.append((cmd, data))
-                    if cmd in (0x58, 0x59) and len(data) == 1:
-                        self.period_ms = data[0]
-            if self.period_ms and self.streaming and time.monotonic() >= next_t:
-                ticks += 1
-                out = self.packet(ticks)
-                if self.garble:
-                    junk = self.rng.integers(0, 256, int(self.rng.integers(1, 40)), dtype=np.uint8).tobytes()
-                    out = junk + b"\x9a" + out
-                try:
-                    os.write(self.master, out)
-                except (BlockingIOError, OSError):
-                    pass  # the reader is behind or gone; a real sensor drops frames too
-                next_t = time.monotonic() + self.period_ms / 1000.0
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(1)
-        os.close(self.master)
-        os.close(self.slave)
-
-
-class FakeUR:
-    """ur_rtde's RTDEControlInterface + RTDEReceiveInterface method names; the arm reaches each servoJ target.
-
-    `drive` moves the joints by that much per getActualQ call (a person or teleop rig moving the
-    arm); `fail` is an exception raised by the next servoJ / getActualQ.
-    """
-
-    def __init__(self, q0, cfg: robot.RobotConfig):
-        self.q = np.array(q0, dtype=float)
-        self.cfg = cfg
-        self.force = np.zeros(6)
-        self.calls: list[tuple] = []
-        self.drive: np.ndarray | None = None
-        self.fail: BaseException | None = None
-        self.fail_after = 0
-        self.dt = 1.0 / cfg.control_hz
-
-    def _maybe_fail(self) -> None:
-        if self.fail is not None:
-            if self.fail_after <= 0:
-                raise self.fail
-            self.fail_after -= 1
-
-    # control
-    def initPeriod(self) -> float:
-        return time.perf_counter()
-
-    def waitPeriod(self, t: float) -> None:
-        time.sleep(max(0.0, t + self.dt - time.perf_counter()))
-
-    def servoJ(self, q, speed, acceleration, t, lookahead_time, gain) -> bool:
-        self._maybe_fail()
-        self.calls.append(("servoJ", list(q), t, lookahead_time, gain))
-        self.q = np.array(q, dtype=float)
-        return True
-
-    def servoStop(self, a: float = 10.0) -> bool:
-        self.calls.append(("servoStop",))
-        return True
-
-    def stopScript(self) -> None:
-        self.calls.append(("stopScript",))
-
-    def setWatchdog(self, min_frequency: float = 10.0) -> bool:
-        return True
-
-    def kickWatchdog(self) -> bool:
-        return True
-
-    def teachMode(self) -> bool:
-        self.calls.append(("teachMode",))
-        return True
-
-    def endTeachMode(self) -> bool:
-        self.calls.append(("endTeachMode",))
-        return True
-
-    def disconnect(self) -> None:
-        self.calls.append(("disconnect",))
-
-    # receive
-    def isConnected(self) -> bool:
-        return True
-
-    def getActualQ(self) -> list[float]:
-        self._maybe_fail()
-        if self.drive is not None:
-            self.q = self.q + self.drive
-        return self.q.tolist()
-
-    def getTargetQ(self) -> list[float]:
-        return (self.q + 0.001).tolist()
-
-    def getActualTCPPose(self) -> list[float]:
-        a = self.cfg.arm
-        return [*robot.forward_kinematics(self.q, a.dh_a, a.dh_d, a.dh_alpha, a.tcp_offset_m), 0.0, 3.14, 0.0]
-
-    def getActualTCPForce(self) -> list[float]:
-        return self.force.tolist()
-
-    def isProtectiveStopped(self) -> bool:
-        return False
-
-    def isEmergencyStopped(self) -> bool:
-        return False
-
-    def names(self) -> list[str]:
-        return [c[0] for c in self.calls]
-
-
-class FakeCameras:
-    """Two camera frames of the configured size (the RealSense USB link has no protocol we could speak)."""
-
-    def __init__(self, size: tuple[int, int]):
-        H, W = size
-        self.frame = np.random.default_rng(0).integers(0, 256, (2, 3, H, W), dtype=np.uint8)
-
-    def read(self) -> np.ndarray:
-        return self.frame.copy()
-
-    def close(self) -> None:
-        pass
-
-
-class ScriptedKeys:
-    """Operator input: answers to prompts in order ('q' = stop once they run out), and marks by poll count."""
-
-    def __init__(self, answers: list[str], marks: dict[int, str] | None = None):
-        self.answers, self.marks, self.polls, self.prompts = list(answers), dict(marks or {}), 0, []
-
-    def wait_line(self, prompt: str, keepalive=None) -> str:
-        self.prompts.append(prompt)
-        return self.answers.pop(0) if self.answers else "q"
-
-    def poll(self) -> str | None:
-        self.polls += 1
-        return self.marks.get(self.polls)
+from robot_peers import FakeCameras, FakeTSF85, FakeUR, ScriptedKeys, URCapServer, gripper_for, wait_until  # noqa: E402
 
 
 # ---------------------------------------------------------------------------------------------
@@ -344,23 +50,11 @@ def urcap():
 
 def make_cfg(tmp_path: Path, tactile_port: str = "/dev/null", **safety) -> robot.RobotConfig:
     cfg = robot.RobotConfig(control_hz=200.0, image_size=(32, 40), max_steps=50)
-    cfg.tactile = robot.TactileConfig(left_port=tactile_port, right_port=tactile_port, update_period_ms=5,
-                                      calibration_file=str(tmp_path / "tactile.json"), calibration_frames=10)
-    cfg.gripper = robot.GripperConfig(timeout_s=0.5, activation_timeout_s=2.0)
+    cfg.tactile = robot_drivers.TactileConfig(left_port=tactile_port, right_port=tactile_port, update_period_ms=5,
+                                              calibration_file=str(tmp_path / "tactile.json"), calibration_frames=10)
+    cfg.gripper = robot_drivers.GripperConfig(timeout_s=0.5, activation_timeout_s=2.0)
     cfg.safety = robot.SafetyConfig(**{"max_joint_step_rad": 0.05, "action_deadline_s": 0.05, **safety})
     return cfg
-
-
-def gripper_for(server: URCapServer, **kw) -> robot.Gripper:
-    return robot.Gripper(robot.GripperConfig(port=server.port, **{"timeout_s": 0.5, "activation_timeout_s": 2.0, **kw}),
-                         "127.0.0.1").connect()
-
-
-def wait_until(cond, timeout_s: float = 2.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        assert time.monotonic() < deadline, "condition not reached in time"
-        time.sleep(0.01)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -417,7 +111,7 @@ def test_gripper_server_closing_mid_command_is_a_clear_error():
         g = gripper_for(server, timeout_s=2.0)
         assert g.get("STA") == 0
         t0 = time.monotonic()
-        with pytest.raises(robot.HardwareError, match=f"127.0.0.1:{server.port} closed the connection during 'GET OBJ'"):
+        with pytest.raises(robot_drivers.HardwareError, match=f"127.0.0.1:{server.port} closed the connection during 'GET OBJ'"):
             g.get("OBJ")
         assert time.monotonic() - t0 < 1.0  # noticed at once, not after the timeout
     finally:
@@ -429,7 +123,7 @@ def test_gripper_silent_server_times_out():
     try:
         g = gripper_for(server, timeout_s=0.2)
         t0 = time.monotonic()
-        with pytest.raises(robot.HardwareError, match="no answer to 'GET POS'"):
+        with pytest.raises(robot_drivers.HardwareError, match="no answer to 'GET POS'"):
             g.opening()
         assert time.monotonic() - t0 < 1.0
     finally:
@@ -441,8 +135,8 @@ def test_gripper_unreachable_names_address():
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
     s.close()  # nothing listens there now
-    with pytest.raises(robot.HardwareError, match=f"127.0.0.1:{port}"):
-        robot.Gripper(robot.GripperConfig(port=port, timeout_s=0.2), "127.0.0.1").connect()
+    with pytest.raises(robot_drivers.HardwareError, match=f"127.0.0.1:{port}"):
+        robot_drivers.Gripper(robot_drivers.GripperConfig(port=port, timeout_s=0.2), "127.0.0.1").connect()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -450,7 +144,7 @@ def test_gripper_unreachable_names_address():
 # ---------------------------------------------------------------------------------------------
 def test_tactile_decodes_both_maps(tsf, tmp_path):
     cfg = make_cfg(tmp_path, tsf.port)
-    pads = robot.TactilePads(cfg.tactile).connect()
+    pads = robot_drivers.TactilePads(cfg.tactile).connect()
     try:
         assert tsf.period_ms == 5 and (0x58, bytes([5])) in tsf.commands  # synchronous autosend was requested
         raw = pads.read_raw()
@@ -464,7 +158,7 @@ def test_tactile_decodes_both_maps(tsf, tmp_path):
 def test_tactile_finger_ids_select_pads(tsf, tmp_path):
     cfg = make_cfg(tmp_path, tsf.port)
     cfg.tactile.left_finger, cfg.tactile.right_finger = 1, 0
-    pads = robot.TactilePads(cfg.tactile).connect()
+    pads = robot_drivers.TactilePads(cfg.tactile).connect()
     try:
         raw = pads.read_raw()
         np.testing.assert_array_equal(raw[0], RIGHT)
@@ -475,10 +169,10 @@ def test_tactile_finger_ids_select_pads(tsf, tmp_path):
 
 def test_tactile_calibration_and_normalization(tsf, tmp_path):
     cfg = make_cfg(tmp_path, tsf.port)
-    pads = robot.TactilePads(cfg.tactile).connect()
+    pads = robot_drivers.TactilePads(cfg.tactile).connect()
     try:
-        robot.calibrate_tactile(cfg, tactile=pads, log=lambda m: None)
-        cal = robot.TactileCalibration.load(cfg.tactile.calibration_file, cfg.tactile)
+        robot_tools.calibrate_tactile(cfg, tactile=pads, log=lambda m: None)
+        cal = robot_drivers.TactileCalibration.load(cfg.tactile.calibration_file, cfg.tactile)
         np.testing.assert_allclose(cal.baseline, np.stack([LEFT, RIGHT]))
         pads.calibration = cal
         contact = np.stack([LEFT, RIGHT]).copy()
@@ -499,7 +193,7 @@ def test_tactile_calibration_and_normalization(tsf, tmp_path):
 
 def test_tactile_garbled_stream_does_not_crash(tsf, tmp_path):
     cfg = make_cfg(tmp_path, tsf.port)
-    pads = robot.TactilePads(cfg.tactile).connect()
+    pads = robot_drivers.TactilePads(cfg.tactile).connect()
     try:
         tsf.garble = True
         for _ in range(30):  # bounded: ~0.3 s of garbled traffic
@@ -521,11 +215,11 @@ def test_tactile_garbled_stream_does_not_crash(tsf, tmp_path):
 def test_tactile_silent_pad_is_reported(tsf, tmp_path):
     cfg = make_cfg(tmp_path, tsf.port)
     cfg.tactile.stale_after_s = 0.1
-    pads = robot.TactilePads(cfg.tactile).connect()
+    pads = robot_drivers.TactilePads(cfg.tactile).connect()
     try:
         tsf.streaming = False
         time.sleep(0.05)
-        with pytest.raises(robot.HardwareError, match=f"TSF-85 on {tsf.port} sent nothing"):
+        with pytest.raises(robot_drivers.HardwareError, match=f"TSF-85 on {tsf.port} sent nothing"):
             for _ in range(30):
                 pads.read_raw()
                 time.sleep(0.01)
@@ -537,26 +231,25 @@ def test_missing_or_foreign_calibration_refuses_to_run(tsf, tmp_path):
     cfg = make_cfg(tmp_path, tsf.port)
     with pytest.raises(UserError, match="no tactile calibration.*calibrate-tactile"):
         robot.RealEnv(cfg, arm=object(), gripper=object(), cameras=object(), keys=ScriptedKeys([]))
-    pads = robot.TactilePads(cfg.tactile).connect()
+    pads = robot_drivers.TactilePads(cfg.tactile).connect()
     try:
-        robot.calibrate_tactile(cfg, tactile=pads, log=lambda m: None)
+        robot_tools.calibrate_tactile(cfg, tactile=pads, log=lambda m: None)
     finally:
         pads.close()
     cfg.tactile.right_finger = 2
     with pytest.raises(UserError, match="was recorded for pads"):
-        robot.TactileCalibration.load(cfg.tactile.calibration_file, cfg.tactile)
+        robot_drivers.TactileCalibration.load(cfg.tactile.calibration_file, cfg.tactile)
 
 
 # ---------------------------------------------------------------------------------------------
 # safety layer (pure) and the arm through an object with ur_rtde's method names
 # ---------------------------------------------------------------------------------------------
-def test_forward_kinematics_matches_ur_zero_pose():
-    a = robot.ArmConfig()
+def test_safety_tcp_matches_ur_zero_pose():
+    a = robot_drivers.ArmConfig()
     # UR e-Series 5/7.5 kg arm at q = 0: stretched along -x, the well-known (a2+a3, -(d4+d6), d1-d5).
-    p = robot.forward_kinematics(np.zeros(6), a.dh_a, a.dh_d, a.dh_alpha, 0.0)
-    np.testing.assert_allclose(p, [-0.8172, -0.2329, 0.0628], atol=1e-4)
-    p = robot.forward_kinematics(np.zeros(6), a.dh_a, a.dh_d, a.dh_alpha, 0.1)
-    np.testing.assert_allclose(p, [-0.8172, -0.3329, 0.0628], atol=1e-4)
+    for offset, y in ((0.0, -0.2329), (0.1, -0.3329)):
+        p = robot.SafetyLayer(robot.SafetyConfig(), dataclasses.replace(a, tcp_offset_m=offset)).tcp(np.zeros(6))
+        np.testing.assert_allclose(p, [-0.8172, y, 0.0628], atol=1e-4)
 
 
 def test_safety_clips_joint_limits_and_rate():
@@ -576,7 +269,7 @@ def test_safety_clips_joint_limits_and_rate():
 
 
 def test_safety_keeps_tcp_in_box():
-    arm = robot.ArmConfig()
+    arm = robot_drivers.ArmConfig()
     home = np.array(arm.home_q)
     z_home = robot.SafetyLayer(robot.SafetyConfig(), arm).tcp(home)[2]
     box = robot.SafetyConfig(tcp_box_min=(-0.8, -0.5, z_home - 0.01), max_joint_step_rad=0.2)
@@ -596,7 +289,7 @@ def test_safety_keeps_tcp_in_box():
 
 
 def test_safety_overload_and_deadline():
-    s = robot.SafetyLayer(robot.SafetyConfig(tactile_overload=1.2, tcp_force_limit_n=30.0), robot.ArmConfig())
+    s = robot.SafetyLayer(robot.SafetyConfig(tactile_overload=1.2, tcp_force_limit_n=30.0), robot_drivers.ArmConfig())
     assert s.overload(np.zeros((2, 7, 4)), np.zeros(6)) is None
     assert "TCP force 50.0 N" in s.overload(np.zeros((2, 7, 4)), np.array([30.0, 40.0, 0, 5.0, 5.0, 5.0]))
     t = np.zeros((2, 7, 4))
@@ -610,17 +303,17 @@ def test_safety_overload_and_deadline():
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture
 def cell(tsf, urcap, tmp_path):
-    """(cfg, env factory, FakeUR, URCapServer, FakeTSF85) with a calibrated pad set."""
+    """(cfg, env factory, FakeUR, URCapServer, FakeTSF85, log lines) with a calibrated pad set."""
     cfg = make_cfg(tmp_path, tsf.port)
     tsf.maps = np.full((2, 7, 4), 500, dtype=np.uint16)
-    pads = robot.TactilePads(cfg.tactile).connect()
-    pads.calibration = robot.calibrate_tactile(cfg, tactile=pads, log=lambda m: None)
+    pads = robot_drivers.TactilePads(cfg.tactile).connect()
+    pads.calibration = robot_tools.calibrate_tactile(cfg, tactile=pads, log=lambda m: None)
     ur = FakeUR(np.array(cfg.arm.home_q) + 0.1, cfg)
     logs: list[str] = []
     envs = []
 
     def make(keys=None, **kw):
-        arm = robot.Arm(cfg.arm, cfg.control_hz, control=ur, receive=ur)
+        arm = robot_drivers.Arm(cfg.arm, cfg.control_hz, control=ur, receive=ur)
         env = robot.RealEnv(cfg, arm=arm, gripper=gripper_for(urcap), tactile=pads,
                             cameras=FakeCameras(cfg.image_size), keys=keys or ScriptedKeys([]), yes=True,
                             log=logs.append, **kw)
@@ -766,10 +459,11 @@ def test_realenv_asks_before_first_motion(cell, tmp_path):
 # ---------------------------------------------------------------------------------------------
 def _record(cell, keys, saved: dict, mode="freedrive", episodes=1) -> list[Path]:
     cfg, make, ur, urcap, tsf, logs = cell
-    arm = robot.Arm(cfg.arm, cfg.control_hz, control=ur, receive=ur)
-    return robot.record_demos(cfg, "peg", episodes, Path(cfg.tactile.calibration_file).parent / "demos", mode=mode,
-                              yes=True, arm=arm, gripper=gripper_for(urcap), tactile=make.pads,
-                              cameras=FakeCameras(cfg.image_size), keys=keys, save=saved.__setitem__, log=logs.append)
+    arm = robot_drivers.Arm(cfg.arm, cfg.control_hz, control=ur, receive=ur)
+    return robot_tools.record_demos(cfg, "peg", episodes, Path(cfg.tactile.calibration_file).parent / "demos",
+                                    mode=mode, yes=True, arm=arm, gripper=gripper_for(urcap), tactile=make.pads,
+                                    cameras=FakeCameras(cfg.image_size), keys=keys, save=saved.__setitem__,
+                                    log=logs.append)
 
 
 def test_record_demos_freedrive_episode_format(cell):
@@ -815,35 +509,54 @@ def test_record_demos_interrupt_saves_interrupted_episode(cell):
     assert "stopScript" in ur.names() and ur.names().count("endTeachMode") == 1
 
 
+def test_episode_pairs_each_frame_with_the_next_command():
+    rng = np.random.default_rng(0)
+    frames = {"images": [rng.integers(0, 256, (2, 3, 4, 5), dtype=np.uint8) for _ in range(4)],
+              "state": [rng.normal(size=7).astype(np.float32) for _ in range(4)],
+              "tactile": [rng.random((2, 7, 4), dtype=np.float32) for _ in range(4)],
+              "command": [rng.normal(size=7).astype(np.float32) for _ in range(4)]}
+    ep = robot_tools._episode(frames, "peg", "insert the peg into the hole", 9, True, False)
+    np.testing.assert_array_equal(ep["actions"], np.stack(frames["command"][1:]))  # action t = command t + 1
+    np.testing.assert_array_equal(ep["state"], np.stack(frames["state"][:3]))
+    np.testing.assert_array_equal(ep["images"], np.stack(frames["images"][:3]))
+    np.testing.assert_array_equal(ep["tactile"], np.stack(frames["tactile"][:3]))
+    assert (ep["seed"], ep["success"], ep["interrupted"], ep["env"]) == (9, True, False, "real")
+    one = {k: v[:1] for k, v in frames.items()}
+    assert robot_tools._episode(one, "peg", "insert the peg into the hole", 0, True, False) is None
+
+
 def test_record_demos_files_are_training_format(cell, tmp_path):
     """Through data.save_episode: failures are written but only successes count and get indexed."""
     data = pytest.importorskip("data")
     cfg, make, ur, urcap, tsf, logs = cell
     out = tmp_path / "real"
-    arm = robot.Arm(cfg.arm, cfg.control_hz, control=ur, receive=ur)
+    arm = robot_drivers.Arm(cfg.arm, cfg.control_hz, control=ur, receive=ur)
     keys = ScriptedKeys(["", "", ""], marks={3: "f", 6: "s"})  # episode 0 fails, episode 1 succeeds
-    paths = robot.record_demos(cfg, "peg", 1, out, mode="external", arm=arm, gripper=gripper_for(urcap),
-                               tactile=make.pads, cameras=FakeCameras(cfg.image_size), keys=keys, log=logs.append)
+    paths = robot_tools.record_demos(cfg, "peg", 1, out, mode="external", arm=arm, gripper=gripper_for(urcap),
+                                     tactile=make.pads, cameras=FakeCameras(cfg.image_size), keys=keys,
+                                     log=logs.append)
     assert [p.name for p in paths] == ["peg_000000.npz", "peg_000001.npz"]
     ep = data.load_episode(paths[1])
     assert ep["success"] and ep["env"] == "real" and ep["images"].shape[1:] == (2, 3, *cfg.image_size)
     meta = data.index_folder(out, env="real", fps=cfg.control_hz)
     assert [e["file"] for e in meta["episodes"]] == ["peg_000001.npz"]
     # Resuming with the target already met records nothing more.
-    assert robot.record_demos(cfg, "peg", 1, out, mode="external", arm=arm, gripper=gripper_for(urcap),
-                              tactile=make.pads, cameras=FakeCameras(cfg.image_size), keys=ScriptedKeys([]),
-                              log=logs.append) == []
+    assert robot_tools.record_demos(cfg, "peg", 1, out, mode="external", arm=arm, gripper=gripper_for(urcap),
+                                    tactile=make.pads, cameras=FakeCameras(cfg.image_size), keys=ScriptedKeys([]),
+                                    log=logs.append) == []
 
 
-def test_instructions_match_the_simulator():
-    sim = pytest.importorskip("sim")
-    assert robot.RobotConfig().instructions == sim.INSTRUCTIONS
+def test_instructions_default_to_the_shared_sentences():
+    cfg = robot.RobotConfig()
+    assert cfg.instructions == common.INSTRUCTIONS and set(cfg.instructions) == set(common.TASKS)
+    # A copy per config, so editing one config's sentences changes neither the shared dict nor another config.
+    assert cfg.instructions is not common.INSTRUCTIONS and cfg.instructions is not robot.RobotConfig().instructions
 
 
 def test_tactile_flips_orient_pads(tsf, tmp_path):
     cfg = make_cfg(tmp_path, tsf.port)
     cfg.tactile.flip_rows, cfg.tactile.flip_cols = (True, False), (False, True)
-    pads = robot.TactilePads(cfg.tactile).connect()
+    pads = robot_drivers.TactilePads(cfg.tactile).connect()
     try:
         raw = pads.read_raw()
         np.testing.assert_array_equal(raw[0], LEFT[::-1])
@@ -855,13 +568,17 @@ def test_tactile_flips_orient_pads(tsf, tmp_path):
 def test_robot_check_reports_every_part(cell):
     cfg, make, ur, urcap, tsf, logs = cell
     env = make()
-    rows = robot.robot_check(cfg, arm=env.arm, gripper=gripper_for(urcap), tactile=env.tactile,
-                             cameras=FakeCameras(cfg.image_size), log=logs.append)
+    rows = robot_tools.robot_check(cfg, arm=env.arm, gripper=gripper_for(urcap), tactile=env.tactile,
+                                   cameras=FakeCameras(cfg.image_size), log=logs.append)
     assert [r["part"] for r in rows] == ["arm", "gripper", "tactile", "cameras"]
     assert all(r["status"] == "ok" for r in rows)
     assert "kinematics vs controller TCP 0 mm" in rows[0]["detail"]
     assert "STA=3" in rows[1]["detail"] and "left 7x4" in rows[2]["detail"]
     assert "servoJ" not in ur.names()  # nothing moved
+    table = logs[-1].splitlines()  # printed as one aligned table: header, rule, one line per part
+    assert table[0].split() == ["part", "address", "status", "detail"] and len(table) == 2 + len(rows)
+    assert [line.split()[0] for line in table[2:]] == ["arm", "gripper", "tactile", "cameras"]
+    assert table[2].index(rows[0]["address"]) == table[0].index("address")  # columns aligned
 
 
 def test_robot_check_unreachable_parts_fail_fast(tmp_path):
@@ -871,10 +588,10 @@ def test_robot_check_unreachable_parts_fail_fast(tmp_path):
     s.close()
     cfg = make_cfg(tmp_path, str(tmp_path / "no-such-tty"))
     cfg.arm.ip = "127.0.0.1"
-    cfg.gripper = robot.GripperConfig(port=port, timeout_s=0.3)
+    cfg.gripper = robot_drivers.GripperConfig(port=port, timeout_s=0.3)
     t0 = time.monotonic()
     with pytest.raises(UserError) as e:
-        robot.robot_check(cfg, log=lambda m: None)
+        robot_tools.robot_check(cfg, log=lambda m: None)
     assert time.monotonic() - t0 < 5
     msg = str(e.value)
     assert "arm at 127.0.0.1:30004" in msg and f"gripper at 127.0.0.1:{port}" in msg and "no-such-tty" in msg
@@ -892,14 +609,15 @@ def test_config_yaml_loads_and_rejects_unknown_keys(tmp_path):
         robot.load_robot_config(bad)
 
 
+@pytest.mark.slow  # imports torch (seconds)
 def test_resize_image_crops_centre_and_resizes():
     img = np.zeros((480, 640, 3), dtype=np.uint8)
     img[:, :80] = 255  # cropped away by a square centre crop (columns 80..560 remain)
     img[:, 560:] = 255
-    out = robot.resize_image(img, (96, 96))
+    out = robot_drivers.resize_image(img, (96, 96))
     assert out.shape == (3, 96, 96) and out.dtype == np.uint8 and out.max() == 0
     flat = np.full((480, 640, 3), 77, dtype=np.uint8)
-    assert (robot.resize_image(flat, (32, 40)) == 77).all()
+    assert (robot_drivers.resize_image(flat, (32, 40)) == 77).all()
 
 
 def test_operator_keys_never_block_the_loop():
@@ -920,20 +638,21 @@ def test_operator_keys_never_block_the_loop():
 
 def test_hung_library_connect_is_bounded():
     t0 = time.monotonic()
-    with pytest.raises(robot.HardwareError, match="did not finish within 0.2 s"):
-        robot._call_with_timeout(lambda: time.sleep(5), 0.2, "arm: RTDE receive connection to 10.0.0.1")
+    with pytest.raises(robot_drivers.HardwareError, match="did not finish within 0.2 s"):
+        robot_drivers._call_with_timeout(lambda: time.sleep(5), 0.2, "arm: RTDE receive connection to 10.0.0.1")
     assert time.monotonic() - t0 < 1.0
-    with pytest.raises(robot.HardwareError, match="failed \\(boom\\)"):
-        robot._call_with_timeout(lambda: (_ for _ in ()).throw(RuntimeError("boom")), 1.0, "arm: RTDE")
+    with pytest.raises(robot_drivers.HardwareError, match="failed \\(boom\\)"):
+        robot_drivers._call_with_timeout(lambda: (_ for _ in ()).throw(RuntimeError("boom")), 1.0, "arm: RTDE")
 
 
-def test_pipeline_rollout_runs_on_realenv(cell):
+@pytest.mark.slow  # imports torch and the model (seconds)
+def test_evaluate_rollout_runs_on_realenv(cell):
     """The rollout code used in simulation drives RealEnv unchanged."""
-    pipeline = pytest.importorskip("pipeline")
+    evaluate = pytest.importorskip("evaluate")
     cfg, make, ur, urcap, tsf, logs = cell
     cfg.max_steps = 4
 
-    class Reach:  # duck-typed like pipeline.Policy: reset(seed), act(obs) -> action [7]
+    class Reach:  # duck-typed like evaluate.Policy: reset(seed), act(obs) -> action [A]
         def reset(self, seed):
             pass
 
@@ -941,6 +660,6 @@ def test_pipeline_rollout_runs_on_realenv(cell):
             return np.concatenate([obs["state"][:6] + 0.02, [0.5]])
 
     env = make(keys=ScriptedKeys(["", "n"]))
-    res = pipeline.rollout(env, Reach(), seed=7)
+    res = evaluate.rollout(env, Reach(), seed=7)
     assert res["steps"] == 4 and not res["success"] and res["tactile"].shape == (5, 2, 7, 4)
     assert urcap.reg["PRE"] == 128

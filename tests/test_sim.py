@@ -1,17 +1,24 @@
-"""Tests of the simulated cell (sim.py): kinematics, tactile pads, determinism, tasks, bad input.
+"""Tests of the simulated cell (sim.py) and its tasks (tasks.py): kinematics, tactile pads, determinism,
+tasks and their scripted controllers, bad input.
 
-Run: `.venv/bin/python -m pytest tests/test_sim.py -q` (about a minute on 2 cores; images only where checked).
+Run: `.venv/bin/python -m pytest tests/test_sim.py -q` (about 15 s on 2 cores; images only where checked);
+`-m "not slow"` skips the whole-episode sweeps over every task.
 """
 from __future__ import annotations
 
 import dataclasses
 import math
+import pickle
+from pathlib import Path
 
 import numpy as np
 import pybullet as pb
 import pytest
 
+import kinematics
 import sim
+import tasks
+from common import TASKS, UserError
 
 
 def hold_action(env: sim.Env) -> np.ndarray:
@@ -36,7 +43,7 @@ def test_tool0_matches_ur_dh_kinematics():
         for j, qi in zip(env.arm_joints, q):
             pb.resetJointState(robot, j, qi, physicsClientId=cid)
         st = pb.getLinkState(robot, env.tool0, computeForwardKinematics=True, physicsClientId=cid)
-        T = sim.ur_fk(q)[-1]
+        T = kinematics.dh_frames(q)[-1]
         np.testing.assert_allclose(st[4], T[:3, 3], atol=1e-6)
         np.testing.assert_allclose(np.array(pb.getMatrixFromQuaternion(st[5])).reshape(3, 3), T[:3, :3], atol=1e-6)
         if not q.any():
@@ -45,11 +52,11 @@ def test_tool0_matches_ur_dh_kinematics():
 
 
 def test_ik_reaches_target_pose():
-    q = sim.ur_ik(np.array([0.5, 0.05, 0.1]), sim.down_rotation(0.3), sim.HOME_Q, iters=100)
-    T = sim.ur_fk(q)[-1]
-    tcp = T[:3, 3] + T[:3, 2] * sim.TCP_OFFSET
+    q = kinematics.ur_ik(np.array([0.5, 0.05, 0.1]), kinematics.down_rotation(0.3), sim.HOME_Q, iters=100)
+    T = kinematics.dh_frames(q)[-1]
+    tcp = T[:3, 3] + T[:3, 2] * kinematics.TCP_OFFSET
     np.testing.assert_allclose(tcp, [0.5, 0.05, 0.1], atol=1e-5)
-    np.testing.assert_allclose(T[:3, :3], sim.down_rotation(0.3), atol=1e-5)
+    np.testing.assert_allclose(T[:3, :3], kinematics.down_rotation(0.3), atol=1e-5)
 
 
 # -- observations -----------------------------------------------------------------------------
@@ -93,7 +100,7 @@ def test_clutter_adds_objects():
 def test_taxels_zero_before_contact():
     env = sim.Env("chip", render=False)
     obs, _ = env.reset(seed=0)
-    expert = sim.Expert(env, "oracle")
+    expert = tasks.Expert(env, "oracle")
     for _ in range(60):  # approaching in free space, gripper open
         assert np.all(obs["tactile"] == 0.0)
         obs, *_ = env.step(expert.act(obs))
@@ -126,7 +133,7 @@ def test_grasp_near_the_tip_lights_tip_rows_only():
     """The chip is grasped with the fingertips 1.5 mm above the table: only the tip rows touch it."""
     env = sim.Env("chip", render=False)
     obs, _ = env.reset(seed=1)
-    expert = sim.Expert(env, "oracle")
+    expert = tasks.Expert(env, "oracle")
     for _ in range(200):
         obs, *_ = env.step(expert.act(obs))
         if min(obs["tactile"][0].sum(), obs["tactile"][1].sum()) * 2.0 > 0.5:
@@ -180,7 +187,7 @@ def test_wiping_pushes_eraser_into_right_pad():
     """Pressing the board along the closing axis: the pad imbalance equals the press force."""
     env = sim.Env("wipe", render=False)
     obs, _ = env.reset(seed=0)
-    expert = sim.Expert(env, "oracle")
+    expert = tasks.Expert(env, "oracle")
     for _ in range(300):
         obs, _, term, _, _ = env.step(expert.act(obs))
         if getattr(env.task, "press_force", 0.0) > 2.0 or term:
@@ -197,7 +204,7 @@ def test_same_seed_bit_identical_for_100_steps():
     def rollout(seed):
         env = sim.Env("chip", condition="clutter", image_size=32, tactile_noise=0.01)
         obs, _ = env.reset(seed=seed)
-        expert = sim.Expert(env, "oracle")
+        expert = tasks.Expert(env, "oracle")
         out = []
         for _ in range(100):
             obs, *_ = env.step(expert.act(obs))
@@ -214,17 +221,18 @@ def test_same_seed_bit_identical_for_100_steps():
 def test_reset_reuses_env_deterministically():
     env = sim.Env("cap", render=False)
     first = env.reset(seed=4)[0]["state"]
-    env.reset(seed=9)
+    other = env.reset(seed=9)[0]["state"]
     again = env.reset(seed=4)[0]["state"]
-    assert np.array_equal(first, again)
+    assert np.array_equal(first, again) and not np.array_equal(first, other)
     env.close()
 
 
 # -- tasks ------------------------------------------------------------------------------------
-@pytest.mark.parametrize("task", sim.TASKS)
+@pytest.mark.slow
+@pytest.mark.parametrize("task", TASKS)
 def test_oracle_succeeds_and_doing_nothing_fails(task):
     env = sim.Env(task, render=False)
-    expert = sim.Expert(env, "oracle")
+    expert = tasks.Expert(env, "oracle")
     for seed in (0, 1):
         expert.reset()
         res = run(env, expert.act, seed)
@@ -243,13 +251,14 @@ HARD = {  # hidden variable pinned far from its nominal value: nominal must fail
 }
 
 
-@pytest.mark.parametrize("task", sim.TASKS)
+@pytest.mark.slow
+@pytest.mark.parametrize("task", TASKS)
 def test_hidden_variable_decides_and_touch_reveals_it(task):
     cfg = dataclasses.replace(sim.SimConfig(), **HARD[task])
     env = sim.Env(task, render=False, config=cfg)
     outcome = {}
     for mode in ("nominal", "tactile"):
-        outcome[mode] = run(env, sim.Expert(env, mode).act, 3)["success"]
+        outcome[mode] = run(env, tasks.Expert(env, mode).act, 3)["success"]
     assert outcome == {"nominal": False, "tactile": True}
     env.close()
 
@@ -274,7 +283,7 @@ def test_unknown_names_raise_naming_valid_ones():
         sim.Env("peg", condition="foggy")
     env = sim.Env("peg", render=False)
     with pytest.raises(ValueError, match="oracle, nominal, tactile"):
-        sim.Expert(env, "human")
+        tasks.Expert(env, "human")
     env.close()
     with pytest.raises(ValueError, match="must be a multiple"):
         sim.SimConfig(control_hz=70)
@@ -299,10 +308,6 @@ def test_bad_actions_raise_and_leave_state_untouched():
 
 
 def test_config_yaml_holds_the_defaults_and_rejects_unknown_keys(tmp_path):
-    from pathlib import Path
-
-    from common import UserError
-
     assert sim.load_config(Path(__file__).parent.parent / "configs" / "sim.yaml") == sim.SimConfig()
     bad = tmp_path / "bad.yaml"
     bad.write_text("grip_stifness: 3.0\n")
@@ -313,16 +318,45 @@ def test_config_yaml_holds_the_defaults_and_rejects_unknown_keys(tmp_path):
         sim.load_config(bad)
 
 
+def test_config_from_applies_overrides_and_names_bad_keys():
+    assert sim.config_from(None) == sim.SimConfig()
+    assert sim.config_from({"pose_scale": 0.0}) == sim.SimConfig(pose_scale=0.0)
+    with pytest.raises(UserError, match="sim.pose_sclae"):
+        sim.config_from({"pose_sclae": 0.0})
+    with pytest.raises(UserError, match="pose_scale"):
+        sim.config_from({"pose_scale": -1.0})
+
+
+def test_env_and_expert_builds_a_rendering_oracle_and_pickles_by_reference():
+    env, expert = sim.env_and_expert("peg", "low_light", 16, {"pose_scale": 0.0})
+    try:
+        assert env.render and env.condition == "low_light" and env.cfg == sim.SimConfig(pose_scale=0.0)
+        assert expert.env is env and expert.mode == "oracle"
+        obs, _ = env.reset(seed=0)
+        assert obs["images"].shape == (2, 3, 16, 16)
+    finally:
+        env.close()
+    assert pickle.loads(pickle.dumps(sim.env_and_expert)) is sim.env_and_expert  # collect's workers get it
+
+
 def test_run_experts_table_shape():
+    """One cap episode per controller on seed 0, whose thread needs more turns than the nominal 3/4."""
+    env = sim.Env("cap", render=False)
+    env.reset(seed=0)
+    assert env.task.hidden["turns"] > env.cfg.cap_turns_nominal + 0.1
+    env.close()
     table = sim.run_experts(tasks=("cap",), modes=("oracle", "nominal"), conditions=("normal",), trials=1,
                             progress=False)
     cell = table["cap"]["oracle"]["normal"]
     assert cell["trials"] == 1 and cell["successes"] == 1 and cell["success_rate"] == 1.0
+    assert cell["seeds"] == [0, 0] and cell["mean_steps"] < env.max_steps
+    assert table["cap"]["nominal"]["normal"] == {"success_rate": 0.0, "successes": 0, "trials": 1, "seeds": [0, 0],
+                                                 "mean_steps": float(env.max_steps)}
     with pytest.raises(ValueError, match="valid tasks"):
         sim.run_experts(tasks=("nope",), trials=1, progress=False)
 
 
-@pytest.mark.parametrize("task", sim.TASKS)
+@pytest.mark.parametrize("task", TASKS)
 def test_pose_scale_zero_fixes_poses_but_not_hidden_variables(task):
     """pose_scale=0 puts objects and the start at their nominal places; a seed's hidden variable stays."""
     fixed = sim.Env(task, render=False, config=sim.SimConfig(pose_scale=0.0))
@@ -345,8 +379,8 @@ def test_pose_scale_zero_fixes_poses_but_not_hidden_variables(task):
 def test_oracle_detours_are_executed_but_labelled_with_the_path():
     """DART labels: during a detour the executed target is off the path by the detour, the label is on it."""
     env = sim.Env("peg", render=False)
-    ex = sim.Expert(env, "oracle")
-    tcp = lambda q: (ur := sim.ur_fk(q)[-1])[:3, 3] + ur[:3, 2] * sim.TCP_OFFSET  # noqa: E731
+    ex = tasks.Expert(env, "oracle")
+    tcp = lambda q: (ur := kinematics.dh_frames(q)[-1])[:3, 3] + ur[:3, 2] * kinematics.TCP_OFFSET  # noqa: E731
     try:
         for seed in range(6):  # a detour happens in about half of the free-space moves
             obs, _ = env.reset(seed=seed)

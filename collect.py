@@ -1,0 +1,362 @@
+"""collect: the scripted oracle expert of the simulator records demonstrations into a data folder.
+
+The episode files and meta.json it writes are the format of data.py; `train` reads them from there.
+
+Design choices:
+- Attempt j of a task uses the seed `attempt_seed(seed, task, j)`; attempts are handed out in order
+  of j and never more than the episodes still missing, so the kept episodes are the first successful
+  attempts whatever the number of workers. Failed attempts go to `attempts.jsonl` and are not
+  retried on resume.
+- meta.json is written first with `finished: false` and the collect settings, so an interrupted run
+  is resumed only with the same settings; the episodes already on disk count.
+- workers > 1 are spawned processes (no fork: a forked pybullet parent is not safe to copy), each
+  with its own env, fed one attempt at a time. They import this module, data.py and sim.py but
+  never torch.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import multiprocessing as mp
+import os
+import queue
+import time
+import traceback
+from collections import deque
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+import sim
+from common import CONDITIONS, TASKS, UserError, append_jsonl, to_dict
+from data import (ARRAY_KEYS, FORMAT_VERSION, FPS, META_NAME, check_format_version, episode_name, load_episode,
+                  make_episode, save_episode, write_metadata)
+
+ATTEMPTS_NAME = "attempts.jsonl"  # one line per finished collect attempt, appended as it goes
+ATTEMPTS_PER_TASK = 100_000  # seed block of one task; also the upper bound on attempts per task
+
+
+def attempt_seed(seed: int, task: str, attempt: int) -> int:
+    """Sim seed of attempt `attempt` (0, 1, ...) of `task` in a collect run with base `seed`.
+
+    Seeds of `collect --seed s` lie in [s * 10**6, s * 10**6 + 4 * 10**5): one block per task, so no two
+    episodes of a dataset share a seed, and evaluation can keep clear of them (e.g. seeds >= 10**9).
+    """
+    if task not in TASKS:
+        raise UserError(f"unknown task '{task}'; the tasks are {', '.join(TASKS)} (or 'all').")
+    if seed < 0:
+        raise UserError(f"--seed must be >= 0, got {seed}.")
+    if not 0 <= attempt < ATTEMPTS_PER_TASK:
+        raise ValueError(f"attempt {attempt} outside [0, {ATTEMPTS_PER_TASK})")
+    return seed * 10 * ATTEMPTS_PER_TASK + TASKS.index(task) * ATTEMPTS_PER_TASK + attempt
+
+
+def record_attempt(env: Any, expert: Any, task: str, seed: int) -> dict:
+    """Roll the expert out once from `seed`; the episode pairs the observation at t with the expert's action
+    at t: the one applied, or its `label` where the expert records another (the oracle's DART detours)."""
+    obs, info = env.reset(seed=seed)
+    expert.reset()
+    instruction = str(obs["instruction"])
+    frames: dict[str, list[np.ndarray]] = {k: [] for k in ARRAY_KEYS}
+    for _ in range(env.max_steps):
+        action = np.asarray(expert.act(obs), dtype=np.float32)  # [A], executed
+        label = np.asarray(getattr(expert, "label", action), dtype=np.float32)  # [A], recorded (DART)
+        # Copies: an env may hand out the same buffers every step.
+        frames["images"].append(np.array(obs["images"], dtype=np.uint8))  # [V, C, Hi, Wi]
+        frames["state"].append(np.array(obs["state"], dtype=np.float32))  # [S]
+        frames["tactile"].append(np.array(obs["tactile"], dtype=np.float32))  # [F, 7, 4]
+        frames["actions"].append(label.copy())
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    return make_episode(frames, task=task, instruction=instruction, seed=seed,
+                        success=bool(info.get("success", False)), env="sim")
+
+
+class _AttemptRunner:
+    """Runs attempts in one process, keeping the env of the current task (closed when the task changes)."""
+
+    def __init__(self, factory: Callable, condition: str, image_size: int, out: Path):
+        self.factory, self.condition, self.image_size, self.out = factory, condition, image_size, out
+        self.task, self.env, self.expert = None, None, None
+
+    def run(self, job: tuple[str, int, int]) -> dict:
+        task, attempt, seed = job
+        if task != self.task:
+            self.close()
+            self.env, self.expert = self.factory(task, self.condition, self.image_size)
+            self.task = task
+        ep = record_attempt(self.env, self.expert, task, seed)
+        name = None
+        if ep["success"]:
+            name = episode_name(task, seed)
+            save_episode(self.out / name, ep)
+        config = getattr(self.env, "config", None) or getattr(self.env, "cfg", None)
+        return {"task": task, "attempt": attempt, "seed": seed, "success": ep["success"], "file": name,
+                "steps": int(ep["state"].shape[0]),
+                "env_config": to_dict(config) if dataclasses.is_dataclass(config) else None}
+
+    def close(self) -> None:
+        if self.env is not None:
+            self.env.close()
+        self.task, self.env, self.expert = None, None, None
+
+
+def _worker_main(jobs: Any, results: Any, factory: Callable, condition: str, image_size: int, out: Path) -> None:
+    """Entry point of a collect worker process: attempts in, ("ok" | "user" | "error", payload) out."""
+    runner = _AttemptRunner(factory, condition, image_size, out)
+    try:
+        while (job := jobs.get()) is not None:
+            try:
+                results.put(("ok", runner.run(job)))
+            except UserError as e:
+                results.put(("user", str(e)))
+            except Exception:
+                results.put(("error", traceback.format_exc()))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        runner.close()
+
+
+class _InlinePool:
+    """workers=1: attempts run in this process, in the order submitted."""
+
+    def __init__(self, *args: Any):
+        self.runner, self.done = _AttemptRunner(*args), deque()
+
+    def submit(self, job: tuple) -> None:
+        self.done.append(self.runner.run(job))
+
+    def get(self) -> dict:
+        return self.done.popleft()
+
+    def close(self) -> None:
+        self.runner.close()
+
+
+class _ProcessPool:
+    """N spawned worker processes, each with its own env, fed one attempt at a time."""
+
+    def __init__(self, n: int, *args: Any):
+        ctx = mp.get_context("spawn")  # no fork: a forked pybullet/torch parent is not safe to copy
+        self.jobs, self.results = ctx.Queue(), ctx.Queue()
+        self.procs = [ctx.Process(target=_worker_main, args=(self.jobs, self.results, *args), daemon=True)
+                      for _ in range(n)]
+        for p in self.procs:
+            p.start()
+
+    def submit(self, job: tuple) -> None:
+        self.jobs.put(job)
+
+    def get(self) -> dict:
+        while True:
+            try:
+                kind, payload = self.results.get(timeout=1.0)
+                break
+            except queue.Empty:
+                dead = [p.exitcode for p in self.procs if p.exitcode is not None]
+                if dead:
+                    raise UserError(f"a collect worker died (exit code {dead[0]}; -9 is usually out of memory); "
+                                    f"whole episodes are kept, rerun the same command to resume.") from None
+        if kind == "user":
+            raise UserError(payload)
+        if kind == "error":
+            raise RuntimeError(f"a collect worker failed:\n{payload}")
+        return payload
+
+    def close(self) -> None:
+        for _ in self.procs:
+            self.jobs.put(None)
+        for p in self.procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.terminate()
+                p.join()
+
+
+def _read_meta_raw(out: Path) -> dict | None:
+    """meta.json of a folder being collected into, finished or not (None if there is none)."""
+    path = out / META_NAME
+    if not path.is_file():
+        return None
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise UserError(f"'{path}' is corrupted ({e}); delete it and rerun the same collect command.") from None
+    if not isinstance(meta, dict) or "settings" not in meta:
+        raise UserError(f"'{path}' was not written by collect; pass another --out.")
+    return meta
+
+
+def _read_attempt_log(path: Path) -> list[dict]:
+    """Records of attempts.jsonl; a last line cut short by a crash is ignored."""
+    if not path.is_file():
+        return []
+    records = []
+    for line in path.read_text().splitlines():
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return records
+
+
+def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers: int = 1, seed: int = 0,
+            condition: str = "normal", image_size: int = 64, progress: bool = True,
+            env_factory: Callable[[str, str, int], tuple[Any, Any]] = sim.env_and_expert,
+            max_attempts_factor: int = 3, sim_config: dict | None = None) -> dict:
+    """Record `episodes` successful oracle demonstrations of each task into `out` and write meta.json.
+
+    Resumable: episode files already in `out` count, failed attempts logged in attempts.jsonl are not
+    retried. At most `max_attempts_factor * episodes` attempts are made per task; a task that stays
+    short ends in a UserError after meta.json is written. `env_factory(task, condition, image_size)`
+    returns `(env, expert)`; it must be importable by name (it is sent to spawned workers).
+    `sim_config` overrides `sim.SimConfig` fields for the default factory (e.g. {"pose_scale": 0.0}).
+    Returns a summary: per task episodes / attempts / expert success rate, and the timing.
+    """
+    tasks = list(dict.fromkeys(tasks))
+    if not tasks:
+        raise UserError("no task given; pass --tasks peg,chip,cap,wipe or --tasks all.")
+    for task in tasks:
+        attempt_seed(seed, task, 0)  # unknown task / bad seed -> UserError
+    if episodes < 1:
+        raise UserError(f"--episodes must be >= 1, got {episodes}.")
+    if workers < 1:
+        raise UserError(f"--workers must be >= 1, got {workers}.")
+    if image_size < 8:
+        raise UserError(f"--image-size must be >= 8, got {image_size}.")
+    sim_changed: dict = {}
+    if env_factory is sim.env_and_expert:
+        if condition not in CONDITIONS:
+            raise UserError(f"unknown condition '{condition}'; the conditions are {', '.join(CONDITIONS)}.")
+        if sim_config:  # a bad key fails here, before any folder is made
+            sc, default = to_dict(sim.config_from(sim_config)), to_dict(sim.SimConfig())
+            # recorded: only the fields that differ from the defaults, as JSON reads them back
+            sim_changed = json.loads(json.dumps({k: v for k, v in sorted(sc.items()) if v != default[k]}))
+            env_factory = functools.partial(sim.env_and_expert, sim_config=dict(sim_config))
+    elif sim_config:
+        raise UserError("sim_config only applies to the simulator; pass it without a custom env_factory.")
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out '{out}' is a file; pass a folder.")
+    out.mkdir(parents=True, exist_ok=True)
+    cap = max_attempts_factor * episodes
+    if cap > ATTEMPTS_PER_TASK:
+        raise UserError(f"--episodes {episodes} is too many; at most {ATTEMPTS_PER_TASK // max_attempts_factor} a task.")
+    # meta.json is written first with finished=false, so a resumed run cannot mix settings either.
+    settings = {"env": "sim", "seed": seed, "condition": condition, "image_size": image_size, "expert": "oracle"}
+    if sim_changed:  # recorded only when some field differs from the defaults
+        settings["sim"] = sim_changed
+    old = _read_meta_raw(out)
+    if old is not None:
+        check_format_version(old.get("format_version"), out / META_NAME)
+        have = old.get("settings", {})
+        for k in sorted(set(settings) | set(have)):
+            if have.get(k) != settings.get(k):
+                raise UserError(f"'{out}' already holds demonstrations collected with {k}={have.get(k)!r} (you asked "
+                                f"for {settings.get(k)!r}); pass another --out, or the same arguments to resume.")
+    else:
+        write_metadata(out, {"format_version": FORMAT_VERSION, "settings": settings, "finished": False, "episodes": []})
+
+    # Where each task stands: attempts with a whole file, attempts logged as failures.
+    log_path = out / ATTEMPTS_NAME
+    log = {(r["task"], r["attempt"]): r for r in _read_attempt_log(log_path)
+           if r.get("task") in TASKS and r.get("seed") == attempt_seed(seed, r["task"], r["attempt"])}
+    present = set(os.listdir(out))
+    succeeded = {t: [j for j in range(cap) if episode_name(t, attempt_seed(seed, t, j)) in present] for t in tasks}
+    failed = {t: {j for (lt, j), r in log.items() if lt == t and not r["success"] and j < cap} for t in tasks}
+    next_j = {t: 0 for t in tasks}
+    inflight = {t: 0 for t in tasks}
+
+    def next_job() -> tuple[str, int, int] | None:
+        # Hand out attempts in order of j, never more than the episodes still missing (see module docstring).
+        for t in tasks:
+            while len(succeeded[t]) + inflight[t] < episodes and next_j[t] < cap:
+                j = next_j[t]
+                next_j[t] += 1
+                if j in failed[t] or j in succeeded[t]:
+                    continue
+                inflight[t] += 1
+                return t, j, attempt_seed(seed, t, j)
+        return None
+
+    start_have = sum(min(len(v), episodes) for v in succeeded.values())
+    bar = tqdm(total=episodes * len(tasks), initial=start_have, unit="ep", desc="collect", disable=not progress,
+               dynamic_ncols=True)
+    n_run = n_ok = 0
+    env_config = old.get("sim_config") if old else None
+    t0 = time.perf_counter()
+    args = (env_factory, condition, image_size, out)
+    pool: _InlinePool | _ProcessPool | None = None  # started at the first attempt: a finished run starts nothing
+    try:
+        pending = 0
+        while True:
+            while pending < workers and (job := next_job()) is not None:
+                pool = pool or (_InlinePool(*args) if workers == 1 else _ProcessPool(workers, *args))
+                pool.submit(job)
+                pending += 1
+            if pending == 0:
+                break
+            r = pool.get()
+            pending -= 1
+            t = r["task"]
+            inflight[t] -= 1
+            cfg = r.pop("env_config", None)
+            env_config = env_config or cfg
+            append_jsonl(log_path, r)
+            log[(t, r["attempt"])] = r
+            (succeeded[t].append if r["success"] else failed[t].add)(r["attempt"])
+            n_run, n_ok = n_run + 1, n_ok + int(r["success"])
+            bar.update(int(r["success"]))
+            bar.set_postfix(expert=f"{n_ok / n_run:.0%}", attempts=n_run)
+    finally:
+        if pool is not None:
+            pool.close()
+        bar.close()
+    seconds = time.perf_counter() - t0
+
+    # meta.json: tasks collected before under the same settings but not asked for now are kept.
+    kept_old = [e for e in (old or {}).get("episodes", []) if e["task"] not in tasks]
+    new = []
+    for t in tasks:
+        for j in sorted(succeeded[t])[:episodes]:
+            s = attempt_seed(seed, t, j)
+            steps = log.get((t, j), {}).get("steps")
+            if steps is None:  # file from a run whose log was lost
+                steps = int(load_episode(out / episode_name(t, s), keys=("state",))["state"].shape[0])
+            new.append({"file": episode_name(t, s), "task": t, "seed": s, "attempt": j, "steps": steps})
+    per_task = dict((old or {}).get("tasks", {}))
+    for t in tasks:
+        tried = sorted(set(succeeded[t]) | failed[t])
+        per_task[t] = {"target": episodes, "episodes": min(len(succeeded[t]), episodes), "attempts": len(tried),
+                       "failed_seeds": sorted(attempt_seed(seed, t, j) for j in failed[t])}
+    probe = load_episode(out / new[0]["file"], keys=("images", "state", "actions", "tactile")) if new else None
+    meta = {
+        "format_version": FORMAT_VERSION, "fps": FPS, "env": "sim", "settings": settings, "finished": True,
+        "image_size": image_size, "condition": condition,
+        "n_cams": int(probe["images"].shape[1]) if probe else None,
+        "state_dim": int(probe["state"].shape[1]) if probe else None,
+        "action_dim": int(probe["actions"].shape[1]) if probe else None,
+        "tactile_shape": list(probe["tactile"].shape[1:]) if probe else None,
+        "sim_config": env_config, "tasks": per_task,
+        "episodes": sorted(kept_old + new, key=lambda e: (e["task"], e["seed"])),
+    }
+    write_metadata(out, meta)
+    summary = {"out": str(out), "seconds": seconds, "attempts_run": n_run, "successes_run": n_ok,
+               "episodes_per_s": n_ok / seconds if seconds > 0 else 0.0,
+               "tasks": {t: {"episodes": per_task[t]["episodes"], "attempts": per_task[t]["attempts"],
+                             "success_rate": (len(succeeded[t]) / max(1, len(succeeded[t]) + len(failed[t])))}
+                         for t in tasks}}
+    short = [t for t in tasks if per_task[t]["episodes"] < episodes]
+    if short:
+        t = short[0]
+        raise UserError(f"the oracle expert succeeded in only {per_task[t]['episodes']} of {per_task[t]['attempts']} "
+                        f"attempts on task '{t}' (cap {cap}); the episodes so far are kept in '{out}', "
+                        f"check the simulator or ask for fewer --episodes.")
+    return summary
+
+

@@ -1,0 +1,202 @@
+"""The typed configuration of a run: `ModelConfig`, `TrainConfig`, `EvalConfig`, gathered in `Config`.
+
+- One dataclass per concern, a default on every field; `load_config` reads a YAML file into them with
+  `common.from_dict`, so an unknown key or a wrong type is a `UserError` naming the key, and
+  "section.key=value" overrides (`--set`) go through the same check.
+- Imports only the standard library and common.py (no torch, no numpy): `cli.py --help`, the
+  simulator and the data tools read a config without loading the model.
+- Shape letters (D, E, K, O, H, P, ...) are those of the glossary at the top of foretac.py.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal, Sequence
+
+from common import UserError, Variant, from_dict, load_yaml, parse_override, to_dict
+
+
+@dataclass
+class ModelConfig:
+    """Everything that decides the network's structure and its loss.
+
+    variant: which model of the paper's Tables I/II is built (same code path for all):
+        foretac         bidirectional cross-attention + forecasting (the paper's model)
+        vla             no tactile input at all (the fine-tuned VLA baseline)
+        film            tactile features modulate z_VL by FiLM (TacFiLM-style baseline)
+        gate            tactile tokens appended to the prefix, scaled by a contact-aware gate (TacVLA-style)
+        concat          tactile tokens appended to the prefix (Table II, row 2)
+        cross           z_VL attends to z_Tac only, no forecasting (Table II, row 3)
+        cross_forecast  z_VL attends to z_Tac + forecasting (Table II, row 4)
+    """
+
+    variant: Variant = "foretac"
+    # --- observation layout ---
+    image_size: int = 64  # Hi = Wi, square RGB images, uint8
+    n_cams: int = 2  # V: external + wrist (paper Sec. IV-A)
+    state_dim: int = 7  # S: 6 joint positions + gripper opening
+    action_dim: int = 7  # A: 6 joint-position targets + gripper command
+    # --- backbone (stand-in for π0.5's SigLIP + PaliGemma) ---
+    width: int = 128  # D, the width of every prefix token
+    n_heads: int = 4  # attention heads of every block (backbone, fusion, forecaster, expert)
+    patch_size: int = 16  # P = (image_size / patch_size)² tokens per view: 64/16 -> 4×4 = 16
+    vision_stem: Literal["conv", "patch"] = "conv"  # how a patch becomes a token: "patch" embeds its pixels
+    #   linearly (ViT); "conv" runs stride-2 3×3 convolutions first, one per `stem_channels` entry
+    #   (Xiao et al. 2021, "Early convolutions help transformers see better"). Deviation: SigLIP uses linear
+    #   patches, but it is pretrained; trained from scratch on ~100 demonstrations the conv stem localizes
+    #   objects better.
+    stem_channels: tuple[int, ...] = (8, 16, 32)  # output channels of the conv stem's stride-2 3×3
+    #   convolutions, one entry per convolution (each halves the resolution); narrow, so that the stem
+    #   stays a small part of a training step on a CPU
+    image_shift: int = 2  # training augmentation: each view is translated by up to ± this many pixels
+    #   (replicate padding, as in DrQ / Diffusion Policy's random crop); 0 turns it off
+    vit_layers: int = 2  # per-view ViT blocks
+    vl_layers: int = 2  # blocks over [z_vis; z_lan+pro] (Eq. 1)
+    vocab_size: int = 1024  # hashed word buckets; 0 is padding
+    max_text_tokens: int = 12  # instruction words kept (the text part of L)
+    state_bins: int = 256  # π0.5 discretizes the normalized state into 256 bins over [-1, 1]
+    state_encoding: Literal["linear", "bins", "bins+linear"] = "linear"  # how state token i is made:
+    #   "bins" = π0.5 (Eq. 1): the embedding of s_i's bin; "linear" = s_i·w_i + b_i, a learned direction
+    #   per state dim (π0 feeds the state continuously); "bins+linear" = their sum. Deviation: with ~100
+    #   demonstrations most of the 256 bins per dim are seen a handful of times and neighbouring bins share
+    #   nothing, so a joint that drifts one bin off the demonstrations meets an untrained embedding and the
+    #   policy jumps; the linear token interpolates between the joint values it saw.
+    mlp_ratio: int = 4  # hidden width of every transformer MLP, as a multiple of its input width
+    # --- tactile (Sec. III-A) ---
+    tactile_history: int = 10  # K
+    tactile_tokens: int = 4  # tokens the tactile MLP emits
+    tactile_hidden: int = 256  # hidden width of the tactile and future-tactile MLPs
+    # --- forecaster (Sec. III-C) ---
+    forecast_offsets: tuple[int, ...] = (5, 10, 15, 20)  # O, in control steps at 60 Hz
+    forecaster_layers: int = 2
+    forecast_loss_weight: float = 1.0  # weight of the ΔT MSE against the flow-matching MSE
+    curriculum_switch: float = 0.75  # fraction of training that uses ground-truth future tokens (Sec. III-D)
+    # --- action expert (flow matching) ---
+    horizon: int = 20  # H, action chunk length at 60 Hz (1/3 s)
+    expert_width: int = 128  # E
+    expert_layers: int = 2
+    flow_steps: int = 10  # Euler steps at inference
+    delta_actions: bool = True  # predict joint targets relative to the current joints (openpi's delta
+    #   actions; the gripper stays absolute). The paper does not say.
+    # --- LoRA (Sec. III-D); 0 means full fine-tuning ---
+    lora_rank: int = 0
+    lora_alpha: float = 16.0
+
+    def __post_init__(self) -> None:
+        bad = []
+        if self.image_size % self.patch_size:
+            bad.append(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
+        if self.vision_stem not in ("conv", "patch"):
+            bad.append(f"vision_stem {self.vision_stem!r} must be 'conv' or 'patch'")
+        if self.state_encoding not in ("linear", "bins", "bins+linear"):
+            bad.append(f"state_encoding {self.state_encoding!r} must be 'linear', 'bins' or 'bins+linear'")
+        if self.vision_stem == "conv":
+            n = len(self.stem_channels)
+            if n < 1 or any(int(c) < 1 for c in self.stem_channels):
+                bad.append(f"stem_channels {list(self.stem_channels)} must be one or more positive channel counts")
+            elif self.patch_size % 2 ** n:
+                bad.append(f"vision_stem 'conv' with {n} stride-2 convolutions (stem_channels) needs a patch_size "
+                           f"that is a multiple of {2 ** n}, got {self.patch_size}")
+        if not 0 <= self.image_shift < self.image_size // 2:
+            bad.append(f"image_shift {self.image_shift} must lie in [0, image_size/2)")
+        if self.width % self.n_heads or self.expert_width % self.n_heads:
+            bad.append(f"width {self.width} and expert_width {self.expert_width} must be multiples of n_heads {self.n_heads}")
+        if not 0.0 <= self.curriculum_switch <= 1.0:
+            bad.append(f"curriculum_switch {self.curriculum_switch} must lie in [0, 1]")
+        if self.tactile_history < 1 or self.horizon < 1 or self.flow_steps < 1:
+            bad.append("tactile_history, horizon and flow_steps must be at least 1")
+        if not self.forecast_offsets or any(o < 1 for o in self.forecast_offsets):
+            bad.append(f"forecast_offsets {self.forecast_offsets} must be positive step offsets")
+        if self.lora_rank < 0:
+            bad.append(f"lora_rank {self.lora_rank} must be >= 0")
+        if bad:
+            raise ValueError("; ".join(bad))
+
+    # Which pieces a variant has; one place, read by the model and the tests.
+    @property
+    def uses_tactile(self) -> bool:
+        return self.variant != "vla"
+
+    @property
+    def uses_forecast(self) -> bool:
+        return self.variant in ("foretac", "cross_forecast")
+
+
+@dataclass
+class TrainConfig:
+    """Optimization. AdamW, linear warmup then cosine decay to `min_lr_ratio`·lr, gradient clipping."""
+
+    steps: int = 3000
+    batch_size: int = 32  # B
+    lr: float = 3e-4
+    min_lr_ratio: float = 0.1
+    weight_decay: float = 0.01
+    warmup_steps: int = 200  # capped at steps // 10 so that short runs are not all warmup
+    grad_clip: float = 1.0
+    seed: int = 0
+    val_fraction: float = 0.1  # episodes held out for validation loss and forecast MAE
+    log_every: int = 20
+    val_every: int = 500
+    ckpt_every: int = 500
+    val_batches: int = 8
+    init: str | None = None  # checkpoint to initialize from (e.g. a trained `vla`), LoRA applies on top
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.batch_size < 1:
+            raise ValueError(f"steps ({self.steps}) and batch_size ({self.batch_size}) must be at least 1")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction {self.val_fraction} must lie in [0, 1)")
+
+
+@dataclass
+class EvalConfig:
+    """Closed-loop evaluation in the simulator."""
+
+    replan: int = 10  # query the policy every `replan` steps and execute its chunk in between
+    trials: int = 20
+    seed: int = 1_000_000_000  # evaluation seeds start here; `collect` seeds (seed·10⁶ + …) stay below it for --seed < 1000
+
+    def __post_init__(self) -> None:
+        if self.replan < 1:
+            raise ValueError(f"replan {self.replan} must be at least 1")
+
+
+@dataclass
+class Config:
+    """The whole configuration; YAML sections `model`, `train`, `eval` and the top-level `device`."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+
+    def __post_init__(self) -> None:
+        if self.eval.replan > self.model.horizon:
+            raise ValueError(f"eval.replan {self.eval.replan} exceeds model.horizon {self.model.horizon}: "
+                             f"the policy would run out of its chunk between queries")
+
+
+def load_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -> Config:
+    """Read a YAML config (defaults when `path` is None) and apply "section.key=value" overrides.
+
+    An unknown key or a value of the wrong type raises `UserError` naming the key.
+    """
+    d = load_yaml(path) if path is not None else {}
+    for ov in overrides:
+        keys, value = parse_override(ov)
+        node = d
+        for k in keys[:-1]:
+            node = node.setdefault(k, {})
+            if not isinstance(node, dict):
+                raise UserError(f"override '{ov}' descends into '{k}', which is not a section.")
+        node[keys[-1]] = value
+    return from_dict(Config, d)
+
+
+def config_diff(a: Config, b: Config, sections: Sequence[str] = ("model",)) -> list[str]:
+    """Keys of the given sections whose values differ between two configs, as 'section.key'."""
+    out = []
+    for s in sections:
+        da, db = to_dict(getattr(a, s)), to_dict(getattr(b, s))
+        out += [f"{s}.{k}" for k in da if da[k] != db.get(k)]
+    return out

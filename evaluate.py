@@ -1,0 +1,309 @@
+"""Closed-loop evaluation of trained ForeTac-VLA checkpoints: what `cli.py eval` runs.
+
+- `Policy`: wraps a checkpoint for rollouts: keeps the K-frame tactile history, normalizes the
+  state, queries the model every `replan` steps and executes its chunk in between.
+- `evaluate(...)`: closed-loop rollouts in sim.py (or the real cell, through `make_env`), one JSONL
+  line per episode as it goes (resumable), success rates with 95 % Wilson intervals (`summarize`),
+  forecast MAE on the rollouts (`forecast_errors`) and on the held-out episodes
+  (`heldout_forecast_mae`, paper Sec. IV-C), optional GIFs (`write_gif`).
+- `results_table(results)`: the Table-I-like text table every command prints.
+
+Shape comments use the axis letters of the glossary at the top of foretac.py.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+import data
+import foretac
+import sim
+from common import TASKS, UserError, append_jsonl, atomic_path, atomic_write_text, format_table
+from config import Config, EvalConfig
+from foretac import ForeTacVLA
+from train import make_dataset, to_device
+
+
+class Policy:
+    """A trained checkpoint as a controller: `reset()` between episodes, `act(obs) -> action [A]`.
+
+    Keeps the last K tactile frames (the first frame repeated before there are K, as in training),
+    normalizes the state with the checkpoint's statistics, queries the model every `replan` steps
+    and executes the first `replan` actions of each chunk. With a forecaster it also keeps the
+    forecasts it made, for the forecast MAE.
+    """
+
+    def __init__(self, model: ForeTacVLA, normalizer: data.Normalizer, replan: int, device: torch.device, seed: int = 0):
+        if not 1 <= replan <= model.cfg.horizon:
+            raise UserError(f"replan {replan} must lie between 1 and the model's chunk horizon {model.cfg.horizon}.")
+        self.model, self.normalizer, self.replan, self.device = model.eval(), normalizer, replan, device
+        self.gen = torch.Generator(device=device)
+        self.seed = seed
+        self.reset()
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: torch.device, replan: int | None = None) -> "Policy":
+        return cls.from_loaded(*foretac.load_checkpoint(path, device), device, replan)
+
+    @classmethod
+    def from_loaded(cls, model: ForeTacVLA, cfg: Config, ck: dict, device: torch.device, replan: int | None = None) -> "Policy":
+        """From the outputs of `foretac.load_checkpoint` (model, config, raw checkpoint)."""
+        return cls(model, data.Normalizer.from_state_dict(ck["normalizer"]), replan or cfg.eval.replan, device)
+
+    def reset(self, seed: int | None = None) -> None:
+        self.history: deque = deque(maxlen=self.model.cfg.tactile_history)
+        self.chunk: np.ndarray | None = None
+        self.i = 0
+        self.forecasts: list[tuple[int, np.ndarray]] = []  # (step, T̂ [O, F, 7, 4])
+        self.t = 0
+        self.gen.manual_seed(self.seed if seed is None else seed)
+
+    def _remember(self, obs: dict) -> None:
+        """Append this step's tactile frame to the K-frame history (the first frame fills it at reset)."""
+        tac = np.asarray(obs["tactile"], np.float32)  # [F, 7, 4]
+        if not self.history:
+            self.history.extend([tac] * self.model.cfg.tactile_history)
+        else:
+            self.history.append(tac)
+
+    def _batch(self, obs: dict) -> dict:
+        """The model's observation batch of one: images, instruction, normalized state, tactile history."""
+        state = self.normalizer.normalize_state(np.asarray(obs["state"], np.float32))  # [S]
+        b = {"images": torch.from_numpy(np.ascontiguousarray(obs["images"]))[None],  # [1, V, C, Hi, Wi]
+             "instruction": [obs["instruction"]],
+             "state": torch.from_numpy(np.asarray(state, np.float32))[None],  # [1, S]
+             "tactile": torch.from_numpy(np.stack(self.history))[None]}  # [1, K, F, 7, 4]
+        return to_device(b, self.device)
+
+    def act(self, obs: dict) -> np.ndarray:
+        self._remember(obs)  # every step, so that the history has no gaps between queries
+        if self.chunk is None or self.i >= self.replan:
+            with torch.inference_mode():
+                a, future = self.model.sample_with_forecast(self._batch(obs), generator=self.gen)  # [1, H, A], [1, O, F, 7, 4]
+            if future is not None:
+                self.forecasts.append((self.t, future[0].cpu().numpy()))
+            self.chunk = self.normalizer.unnormalize_actions(a[0].cpu().numpy())  # [H, A] raw
+            if self.model.cfg.delta_actions:  # joint targets were predicted relative to the current joints
+                self.chunk = data.from_delta(self.chunk, np.asarray(obs["state"], np.float32), data.JOINTS)
+            self.i = 0
+        action = self.chunk[self.i]
+        self.i += 1
+        self.t += 1
+        return np.asarray(action, np.float64)
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a success rate k/n."""
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    den = 1 + z * z / n
+    mid = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, mid - half), min(1.0, mid + half)
+
+
+def eval_seed(base: int, task_index: int, trial: int) -> int:
+    """Evaluation seeds: `base` (default 10⁹) + 10,000·task + trial; `evaluate` refuses any that the training data used."""
+    return base + 10_000 * task_index + trial
+
+
+def forecast_errors(forecasts: list[tuple[int, np.ndarray]], tactile: np.ndarray, offsets: Sequence[int]) -> np.ndarray:
+    """|T̂_{t+o} − T_{t+o}| averaged over taxels, for each forecast whose targets all lie inside the
+    episode -> [n, O] (empty when none does). `tactile` is the episode's [T, F, 7, 4]."""
+    T = len(tactile)
+    rows = [np.abs(pred - tactile[[t + o for o in offsets]]).mean(axis=(1, 2, 3))
+            for t, pred in forecasts if t + max(offsets) < T]
+    return np.asarray(rows).reshape(-1, len(offsets))
+
+
+@torch.no_grad()
+def heldout_forecast_mae(model: ForeTacVLA, normalizer: data.Normalizer, files: Sequence[str | Path],
+                         device: torch.device, batch_size: int = 64, max_windows: int = 4096, seed: int = 0) -> dict | None:
+    """Forecast MAE on held-out episodes (paper Sec. IV-C): |T̂_{t+o} − T_{t+o}| in normalized tactile
+    units, averaged over taxels of both pads, per horizon and overall, over windows whose targets all
+    lie inside the episode (no clamped targets). At most `max_windows` windows, drawn with `seed`.
+    -> {"mean", "per_horizon", "windows", "episodes"} or None when there are no such windows."""
+    c = model.cfg
+    files = [Path(f) for f in files if Path(f).is_file()]
+    if not c.uses_forecast or not files:
+        return None
+    ds = make_dataset(files, c, normalizer)
+    try:
+        ep, t = ds.locate(np.arange(len(ds)))
+        rows = np.flatnonzero(t + max(c.forecast_offsets) < ds.lengths[ep])
+        if len(rows) == 0:
+            return None
+        if len(rows) > max_windows:
+            rows = np.sort(np.random.default_rng(seed).choice(rows, max_windows, replace=False))
+        total = np.zeros(len(c.forecast_offsets))
+        for i in range(0, len(rows), batch_size):
+            batch = to_device(ds.get_batch(rows[i:i + batch_size]), device)
+            err = (model.forecast(batch) - batch["tactile_future"].float()).abs()  # [B, O, F, 7, 4]
+            total += err.mean(dim=(2, 3, 4)).sum(0).double().cpu().numpy()
+    finally:
+        ds.close()
+    per_h = total / len(rows)
+    return {"mean": float(per_h.mean()), "per_horizon": per_h.tolist(), "windows": int(len(rows)), "episodes": len(files)}
+
+
+def rollout(env: Any, policy: Policy, seed: int, record: bool = False) -> dict:
+    """One closed-loop episode -> {success, steps, info, tactile [T, F, 7, 4], frames (when record)}."""
+    obs, info = env.reset(seed=seed)
+    policy.reset(seed)
+    tactile, frames = [np.asarray(obs["tactile"], np.float32)], []
+    if record:
+        frames.append((obs["images"], obs["tactile"]))
+    steps, terminated, truncated = 0, False, False
+    while not (terminated or truncated):
+        obs, _, terminated, truncated, info = env.step(policy.act(obs))
+        tactile.append(np.asarray(obs["tactile"], np.float32))
+        if record:
+            frames.append((obs["images"], obs["tactile"]))
+        steps += 1
+    return {"success": bool(info.get("success", False)), "steps": steps, "info": info,
+            "tactile": np.stack(tactile), "frames": frames}
+
+
+def write_gif(path: Path, frames: list, fps: int = 20, every: int = 3) -> None:
+    """External and wrist views beside both pads' pressure maps, one frame every `every` steps."""
+    from PIL import Image  # matplotlib depends on pillow, so it is always there
+
+    def taxels(p: np.ndarray, h: int) -> np.ndarray:  # [7, 4] in [0, 1] -> [h, h·4/7, 3] heat map
+        rgb = np.stack([p, 0.3 * p, 1 - p], -1).clip(0, 1)  # blue (none) -> red (full scale)
+        img = (rgb * 255).astype(np.uint8)
+        return np.asarray(Image.fromarray(img).resize((max(1, h * 4 // 7), h), Image.NEAREST))
+
+    pics = []
+    for images, tac in frames[::every]:
+        h = images.shape[-2]
+        views = [np.transpose(v, (1, 2, 0)) for v in images]  # V × [Hi, Wi, C]
+        pads = [taxels(np.asarray(tac[k]), h) for k in range(len(tac))]
+        pics.append(Image.fromarray(np.concatenate(views + pads, axis=1)))
+    with atomic_path(path) as tmp:
+        pics[0].save(tmp, format="GIF", save_all=True, append_images=pics[1:], duration=int(1000 / fps), loop=0)
+
+
+def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str | Path, condition: str = "normal",
+             seed: int | None = None, record_dir: str | Path | None = None, device: str = "auto",
+             replan: int | None = None, make_env: Callable | None = None, progress: bool = True) -> dict:
+    """Closed-loop success of a checkpoint on `tasks` × `trials`; results appended as they come.
+
+    `out_dir/episodes.jsonl` gets one line per finished episode; a rerun with the same arguments
+    skips the episodes already there, so a crash loses at most the running one. Writes
+    `out_dir/results.json` and returns the same dict.
+    """
+    dev = foretac.resolve_device(device)
+    model, cfg, ck = foretac.load_checkpoint(ckpt, dev)
+    policy = Policy.from_loaded(model, cfg, ck, dev, replan)
+    base = cfg.eval.seed if seed is None else seed
+    seeds = {task: [eval_seed(base, TASKS.index(task) if task in TASKS else ti, k) for k in range(trials)]
+             for ti, task in enumerate(tasks)}
+    used = set(ck["extra"].get("data_seeds", [])) & {s for v in seeds.values() for s in v}
+    if used:
+        raise UserError(f"evaluation seed {min(used)} was used to collect the training data; pass a --seed far from "
+                        f"the collection seeds (default {EvalConfig().seed}).")
+    sim_cfg = None
+    if make_env is None and ck["extra"].get("sim_config") not in (None, "null"):
+        sim_cfg = sim.config_from(json.loads(ck["extra"]["sim_config"]))
+    run_id = {"ckpt": str(ckpt), "ckpt_step": int(ck["step"]), "condition": condition, "replan": policy.replan}
+    out = Path(out_dir)
+    log = out / "episodes.jsonl"
+    done = {}
+    if log.exists():
+        for line in log.read_text().splitlines():
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut by a crash: that episode runs again
+            if all(r.get(k) == v for k, v in run_id.items()):
+                done[(r["task"], r["seed"])] = r
+    out.mkdir(parents=True, exist_ok=True)
+    offsets = cfg.model.forecast_offsets
+    rows = []
+    total = len(tasks) * trials
+    bar = tqdm(total=total, desc=f"eval {cfg.model.variant}", unit="ep", disable=not progress)
+    for ti, task in enumerate(tasks):
+        env = None
+        for s in seeds[task]:
+            if (task, s) in done:
+                rows.append(done[(task, s)])
+                bar.update(1)
+                continue
+            if env is None:
+                env = make_env(task) if make_env else sim.Env(task, condition=condition, image_size=cfg.model.image_size,
+                                                              config=sim_cfg)
+            t0 = time.perf_counter()
+            r = rollout(env, policy, s, record=record_dir is not None)
+            e = forecast_errors(policy.forecasts, r["tactile"], offsets) if cfg.model.uses_forecast else np.zeros((0, 4))
+            rec = {**run_id, "variant": cfg.model.variant, "task": task, "seed": s,
+                   "success": r["success"], "steps": r["steps"], "wall_s": round(time.perf_counter() - t0, 2),
+                   "forecast_mae": e.mean(0).tolist() if len(e) else None, "forecast_n": int(len(e)),
+                   "info": {k: v for k, v in r["info"].items() if isinstance(v, (bool, int, float, str))}}
+            append_jsonl(log, rec)
+            rows.append(rec)
+            if record_dir is not None:
+                write_gif(Path(record_dir) / f"{task}_{s}_{'ok' if r['success'] else 'fail'}.gif", r["frames"])
+            bar.update(1)
+            bar.set_postfix(success=f"{sum(x['success'] for x in rows)}/{len(rows)}")
+        if env is not None:
+            env.close()
+    bar.close()
+    results = summarize(rows, tasks, cfg.model.variant, condition, str(ckpt))
+    heldout = heldout_forecast_mae(policy.model, policy.normalizer, ck["extra"].get("val_files", []), dev)
+    if heldout is not None:
+        results["forecast_mae_heldout"] = heldout
+    atomic_write_text(out / "results.json", json.dumps(results, indent=2))
+    return results
+
+
+def summarize(rows: list[dict], tasks: Sequence[str], variant: str, condition: str, ckpt: str) -> dict:
+    """Per-task successes, average, Wilson intervals, forecast MAE (per horizon and overall)."""
+    per_task = {}
+    for task in tasks:
+        rs = [r for r in rows if r["task"] == task]
+        k = sum(r["success"] for r in rs)
+        lo, hi = wilson(k, len(rs))
+        per_task[task] = {"successes": k, "trials": len(rs), "rate": k / max(1, len(rs)), "ci95": [round(lo, 4), round(hi, 4)]}
+    k = sum(v["successes"] for v in per_task.values())
+    n = sum(v["trials"] for v in per_task.values())
+    lo, hi = wilson(k, n)
+    res = {"variant": variant, "condition": condition, "ckpt": ckpt, "tasks": per_task,
+           "average": {"successes": k, "trials": n, "rate": k / max(1, n), "ci95": [round(lo, 4), round(hi, 4)]}}
+    fm = [(r["forecast_mae"], r["forecast_n"]) for r in rows if r.get("forecast_mae")]
+    if fm:
+        w = np.array([n for _, n in fm], np.float64)
+        per_h = (np.array([m for m, _ in fm]) * w[:, None]).sum(0) / w.sum()
+        res["forecast_mae_rollout"] = {"mean": float(per_h.mean()), "per_horizon": per_h.tolist(), "forecasts": int(w.sum())}
+    return res
+
+
+def results_table(results: Sequence[dict]) -> str:
+    """A Table-I-like text table: successes/trials per task and the average, each with its 95 % Wilson
+    interval on the row below; then the forecast MAE of each result, one line per kind."""
+    tasks = list(results[0]["tasks"])
+
+    def ci(cell: dict) -> str:
+        return f"[{round(100 * cell['ci95'][0])}, {round(100 * cell['ci95'][1])}]"
+
+    rows, notes = [], []
+    for r in results:
+        a = r["average"]
+        rows.append([r["variant"], r["condition"], *(f"{r['tasks'][t]['successes']}/{r['tasks'][t]['trials']}" for t in tasks),
+                     f"{100 * a['rate']:.1f}%"])
+        rows.append(["", "95% Wilson CI (%)", *(ci(r["tasks"][t]) for t in tasks), ci(a)])
+        for key, what, unit in (("forecast_mae_heldout", "held-out episodes", "windows"), ("forecast_mae_rollout", "rollouts", "forecasts")):
+            if key in r:
+                f = r[key]
+                n = f.get("windows", f.get("forecasts"))
+                notes.append(f"{r['variant']} ({r['condition']}): forecast MAE on {what}: {f['mean']:.2e} (+5/+10/+15/+20: "
+                             + ", ".join(f"{x:.2e}" for x in f["per_horizon"]) + f"; {n} {unit})")
+    return "\n".join([format_table(["variant", "condition", *tasks, "average"], rows, left=2), *notes])

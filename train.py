@@ -1,0 +1,310 @@
+"""Training of ForeTac-VLA policies: what `cli.py train` runs. The model is in foretac.py, the data in data.py.
+
+- `make_dataset(files, model_cfg)`: the one place that builds a dataset for a model (its chunk
+  horizon, tactile history, forecast offsets, delta actions and their statistics); training,
+  validation, the held-out forecast MAE and the speed benchmark all read through it.
+- `train(...)`: AdamW, linear warmup + cosine decay (`lr_at`), gradient clipping, the curriculum
+  switch at `model.curriculum_switch` of the steps (the model reads `progress = step / steps`),
+  JSONL log, validation loss + forecast MAE (`validate`), atomic checkpoints (`last.pt`, `best.pt`),
+  exact resume, NaN stop, and DistributedDataParallel when launched by torchrun (gloo on CPU, nccl
+  on GPU).
+- Every optimizer step reseeds its flow-time and noise draws from (seed, rank, step) (`step_seed`),
+  so a resumed run draws exactly what an uninterrupted one would.
+
+Shape comments use the axis letters of the glossary at the top of foretac.py.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+import data
+import foretac
+from common import UserError, append_jsonl, atomic_write_text
+from config import Config, ModelConfig, TrainConfig, config_diff
+from foretac import ForeTacVLA
+
+
+def make_dataset(files: Sequence[str | os.PathLike], model_cfg: ModelConfig, normalizer: data.Normalizer | None = None,
+                 cache_dir: str | os.PathLike | None = None) -> data.EpisodeDataset:
+    """The dataset of `files` as `model_cfg` reads it: its horizon, tactile history and forecast offsets;
+    with `delta_actions` the first `data.JOINTS` action dims of every chunk relative to the state.
+    Without `normalizer`, the statistics of `files` themselves (of such chunks with delta actions)."""
+    delta_dims = data.JOINTS if model_cfg.delta_actions else 0
+    if normalizer is None:
+        normalizer = (data.delta_chunk_stats(files, model_cfg.horizon, delta_dims) if delta_dims
+                      else data.Normalizer.from_episodes(files))
+    return data.EpisodeDataset(files, normalizer, model_cfg.horizon, model_cfg.tactile_history,
+                               model_cfg.forecast_offsets, cache_dir=cache_dir, delta_dims=delta_dims)
+
+
+def lr_at(step: int, cfg: TrainConfig) -> float:
+    """Linear warmup over `warmup_steps` (at most a tenth of the run, so that a short run is not all
+    warmup), then cosine decay from lr to min_lr_ratio·lr at `steps`."""
+    warmup = max(1, min(cfg.warmup_steps, cfg.steps // 10))
+    if step < warmup:
+        return cfg.lr * (step + 1) / warmup
+    frac = (step - warmup) / max(1, cfg.steps - warmup)
+    return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, frac))))
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    """Move the tensors of a batch to `device`; other entries (the instructions) stay as they are."""
+    return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+
+
+def trainable_parameters(model: ForeTacVLA) -> list[torch.nn.Parameter]:
+    """The parameters the optimizer updates (a LoRA run freezes the backbone)."""
+    return [p for p in model.parameters() if p.requires_grad]
+
+
+def make_optimizer(model: ForeTacVLA, cfg: TrainConfig) -> torch.optim.Optimizer:
+    """AdamW with weight decay on matrices only, betas (0.9, 0.95)."""
+    params = trainable_parameters(model)
+    decay = [p for p in params if p.dim() >= 2]
+    no_decay = [p for p in params if p.dim() < 2]  # norms, biases, embeddings' offsets
+    # The fused kernel updates all ~230 tensors in one pass: 2.7 ms instead of 13.5 ms per step on 2 CPU
+    # cores (7 % of a training step); same update rule, and its state_dict is the standard one.
+    fused = all(p.device.type in ("cpu", "cuda") for p in decay + no_decay)
+    return torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                              {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr, betas=(0.9, 0.95),
+                             fused=fused or None)
+
+
+def step_seed(seed: int, rank: int, step: int) -> int:
+    """Seed of the flow-time and noise draws of one optimizer step on one rank.
+
+    Reseeding every step from (seed, rank, step) makes a resumed run draw exactly what an
+    uninterrupted one would, on any device and for every DDP rank, without saving generator state.
+    """
+    return int(np.random.SeedSequence([seed, rank, step]).generate_state(1, dtype=np.uint64)[0] >> 1)
+
+
+class _Dist:
+    """torchrun's environment -> rank / world size; a single process otherwise."""
+
+    def __init__(self, device: torch.device):
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.enabled = self.world > 1
+        if self.enabled and not torch.distributed.is_initialized():
+            backend = "nccl" if device.type == "cuda" else "gloo"
+            torch.distributed.init_process_group(backend)
+        self.main = self.rank == 0
+
+    def mean(self, x: float) -> float:
+        if not self.enabled:
+            return x
+        t = torch.tensor([x], dtype=torch.float64)
+        torch.distributed.all_reduce(t)
+        return float(t) / self.world
+
+    def barrier(self) -> None:
+        if self.enabled:
+            torch.distributed.barrier()
+
+    def all_finite(self, x: torch.Tensor) -> bool:
+        """True when `x` is finite on every rank (so that all ranks stop together, none hangs)."""
+        ok = torch.isfinite(x.detach()).all().to(torch.float64).reshape(1).cpu()
+        if self.enabled:
+            torch.distributed.all_reduce(ok, op=torch.distributed.ReduceOp.MIN)
+        return bool(ok.item())
+
+    def check_in_sync(self, model: torch.nn.Module) -> None:
+        """After training, every rank must hold the same weights; a difference is a bug, not a user error."""
+        if not self.enabled:
+            return
+        with torch.no_grad():
+            s = torch.stack([p.double().sum() for p in model.parameters()]).sum().reshape(1).cpu()
+        lo, hi = s.clone(), s.clone()
+        torch.distributed.all_reduce(lo, op=torch.distributed.ReduceOp.MIN)
+        torch.distributed.all_reduce(hi, op=torch.distributed.ReduceOp.MAX)
+        if not torch.equal(lo, hi):
+            raise RuntimeError(f"DDP ranks hold different weights after training ({lo.item()} vs {hi.item()})")
+
+    def close(self) -> None:
+        if self.enabled and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+
+
+@torch.no_grad()
+def validate(model: ForeTacVLA, ds: data.EpisodeDataset, cfg: Config, device: torch.device) -> dict:
+    """Validation loss and forecast MAE on fixed batches (the same rows and noise every time).
+
+    Always as at inference (progress 1.0: future tokens from the forecaster), so that losses before
+    and after the curriculum switch compare and `best.pt` is chosen by what a rollout will see.
+    """
+    model.eval()
+    rng = np.random.default_rng(12345)
+    g = torch.Generator(device=device).manual_seed(12345)
+    sums: dict[str, float] = {}
+    n = min(cfg.train.val_batches, max(1, len(ds) // cfg.train.batch_size))
+    for _ in range(n):
+        idx = rng.choice(len(ds), size=min(cfg.train.batch_size, len(ds)), replace=False)
+        _, m = model.loss(to_device(ds.get_batch(idx), device), 1.0, generator=g)
+        for k, v in m.items():
+            sums[k] = sums.get(k, 0.0) + v / n
+    model.train()
+    return {f"val_{k}": v for k, v in sums.items() if k in ("loss", "action_loss", "forecast_loss", "forecast_mae")}
+
+
+def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool = False, stop_at: int | None = None,
+          progress: bool = True) -> dict:
+    """Train `cfg.model.variant` on the episodes in `data_dir`; checkpoints and logs go to `out_dir`.
+
+    `stop_at` ends the run early at that step (with a checkpoint), as an interruption would; `resume`
+    continues from `out_dir/last.pt` and gives the same weights as an uninterrupted run on CPU.
+    Ctrl-C finishes the running step, saves `last.pt` and stops. -> summary dict.
+    """
+    from tqdm import tqdm
+
+    device = foretac.resolve_device(cfg.device)
+    tc, m = cfg.train, cfg.model
+    out = Path(out_dir)
+    last_path = out / "last.pt"
+    log_path = out / "log.jsonl"
+
+    meta = data.read_metadata(data_dir)
+    data.check_metadata(meta, image_size=m.image_size)
+    train_files, val_files = data.split_episodes(meta, tc.val_fraction, tc.seed)
+
+    ck, normalizer = None, None  # without a checkpoint, make_dataset computes the statistics of train_files
+    if resume:
+        if not last_path.is_file():
+            raise UserError(f"--resume was given but '{last_path}' does not exist; drop --resume to start a new run.")
+        ck = foretac.read_checkpoint(last_path)
+        diff = config_diff(foretac.checkpoint_config(ck), cfg, ("model", "train"))
+        if diff:
+            raise UserError(f"cannot resume '{last_path}': its config differs in {', '.join(diff)}; "
+                            f"use the same config and --set values, or a new --out folder.")
+        normalizer = data.Normalizer.from_state_dict(ck["normalizer"])
+    else:
+        if last_path.exists():
+            raise UserError(f"'{out}' already holds a run; pass --resume to continue it or choose a new --out folder.")
+        if m.lora_rank > 0 and not tc.init:
+            raise UserError("model.lora_rank > 0 freezes the backbone, so it needs train.init (--init CKPT) to start "
+                            "from trained weights; set --init or use model.lora_rank=0 for full training.")
+
+    dist = _Dist(device)
+    if dist.enabled and device.type == "cuda":
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.cuda.set_device(device)
+    if dist.enabled and not dist.main:
+        dist.barrier()  # rank 0 builds the dataset caches first; two ranks building one cache would race
+    train_ds = make_dataset(train_files, m, normalizer)
+    normalizer = train_ds.normalizer
+    val_ds = make_dataset(val_files, m, normalizer) if val_files else None
+    if dist.enabled and dist.main:
+        dist.barrier()
+
+    torch.manual_seed(tc.seed)  # parameter initialization
+    model = ForeTacVLA(cfg)
+    if tc.init and ck is None:
+        loaded, fresh = model.load_init(foretac.read_checkpoint(tc.init)["model"])
+        if dist.main:
+            print(f"initialized {len(loaded)} tensors from {tc.init}; {len(fresh)} start fresh (new modules, LoRA adapters)")
+    model.to(device)
+    opt = make_optimizer(model, tc)
+    trainable = trainable_parameters(model)
+    gen = torch.Generator(device=device)  # flow time + noise draws, reseeded every step (step_seed)
+    step, best = 0, float("inf")
+    if ck is not None:
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        step, best = ck["step"], ck["extra"].get("best_val", float("inf"))
+    ddp = torch.nn.parallel.DistributedDataParallel(model) if dist.enabled else model
+    norm_state = normalizer.state_dict()
+    data_seeds = sorted({int(e["seed"]) for e in meta["episodes"]})
+
+    def save(path: Path, at: int) -> None:
+        extra = {"best_val": best, "variant": m.variant, "data": str(data_dir), "data_seeds": data_seeds,
+                 "sim_config": json.dumps(meta.get("sim_config")), "condition": str(meta.get("condition")),
+                 "train_files": [str(f) for f in train_files], "val_files": [str(f) for f in val_files]}
+        foretac.save_checkpoint(path, model, cfg, norm_state, at, opt.state_dict(), extra)
+
+    sampler = data.BatchSampler(len(train_ds), tc.batch_size, tc.seed, dist.rank, dist.world)
+    batches = sampler.iter_from(step)
+    end = min(tc.steps, stop_at) if stop_at is not None else tc.steps
+    if dist.main:
+        out.mkdir(parents=True, exist_ok=True)  # the log's first line may come before the first checkpoint
+    t_start, samples, last_metrics, val = time.perf_counter(), 0, {}, {}
+    bar = tqdm(total=end, initial=step, desc=f"train {m.variant}", unit="step", disable=not (progress and dist.main))
+    interrupted = []  # Ctrl-C is honoured at a step boundary, so the saved step is a whole one
+    old_handler = None
+    if threading.current_thread() is threading.main_thread():
+        old_handler = signal.signal(signal.SIGINT, lambda *_: interrupted.append(True))
+    model.train()
+    try:
+        while step < end and not interrupted:
+            frac = step / tc.steps
+            for group in opt.param_groups:
+                group["lr"] = lr_at(step, tc)
+            gen.manual_seed(step_seed(tc.seed, dist.rank, step))
+            t0 = time.perf_counter()
+            batch = to_device(train_ds.get_batch(next(batches)), device)
+            t_data = time.perf_counter() - t0
+            loss, metrics = ddp(batch, frac, gen)  # == model.loss(...); through DDP when distributed
+            if not dist.all_finite(loss):
+                raise UserError(f"the loss became {loss.item()} at step {step}; the last good checkpoint "
+                                f"'{last_path}' is kept; lower train.lr or check the data.")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            gnorm = torch.nn.utils.clip_grad_norm_(trainable, tc.grad_clip)
+            if not torch.isfinite(gnorm):  # gradients are all-reduced, so every rank sees the same norm
+                raise UserError(f"the gradients became {float(gnorm)} at step {step}; the last good checkpoint "
+                                f"'{last_path}' is kept; lower train.lr or check the data.")
+            opt.step()
+            step += 1
+            samples += len(batch["instruction"]) * dist.world
+            dt = time.perf_counter() - t_start
+            last_metrics = {**metrics, "grad_norm": float(gnorm), "lr": lr_at(step - 1, tc), "data_s": t_data}
+            if step % tc.log_every == 0 or step == end:
+                rec = {"step": step, **{k: round(v, 6) for k, v in last_metrics.items()},
+                       "samples_per_s": round(samples / dt, 1), "wall_s": round(dt, 1)}
+                if dist.main:
+                    append_jsonl(log_path, rec)
+                bar.set_postfix(loss=f"{metrics['loss']:.3f}", act=f"{metrics['action_loss']:.3f}",
+                                fc=f"{metrics['forecast_loss']:.4f}", sps=f"{samples / dt:.0f}")
+            if val_ds is not None and (step % tc.val_every == 0 or step == end):
+                val = {k: dist.mean(v) for k, v in validate(model, val_ds, cfg, device).items()}
+                if dist.main:
+                    append_jsonl(log_path, {"step": step, **{k: round(v, 6) for k, v in val.items()}})
+                    if val["val_loss"] < best:
+                        best = val["val_loss"]
+                        save(out / "best.pt", step)
+            if dist.main and (step % tc.ckpt_every == 0 or step == end):
+                save(last_path, step)
+            bar.update(1)
+        if interrupted:
+            if dist.main:
+                save(last_path, step)
+                print(f"\ninterrupted at step {step}; saved {last_path}; rerun with --resume to continue.")
+            raise KeyboardInterrupt
+    finally:
+        if old_handler is not None:
+            signal.signal(signal.SIGINT, old_handler)
+        bar.close()
+        train_ds.close()
+        if val_ds is not None:
+            val_ds.close()
+    dist.check_in_sync(model)
+    wall = time.perf_counter() - t_start
+    summary = {"variant": m.variant, "step": step, "steps": tc.steps, "wall_s": round(wall, 1),
+               "world_size": dist.world, "global_batch": tc.batch_size * dist.world,
+               "samples_per_s": round(samples / max(wall, 1e-9), 1), "train_episodes": len(train_files),
+               "val_episodes": len(val_files), **{k: round(v, 6) for k, v in last_metrics.items()},
+               **{k: round(v, 6) for k, v in val.items()}, "last": str(last_path),
+               "best": str(out / "best.pt") if (out / "best.pt").exists() else None}
+    if dist.main:
+        atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+    dist.close()
+    return summary
