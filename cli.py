@@ -2,7 +2,7 @@
 
 Commands
   demo               collect -> train -> eval on a small built-in setting (the main job)
-  collect            record demonstrations (scripted oracle in sim, or a person on the real cell)
+  collect            record demonstrations (a scripted expert in sim, or a person on the real cell)
   train              train a variant on collected demonstrations
   eval               closed-loop success rates in sim (or on the real cell)
   experts            success table of the scripted controllers (oracle / nominal / tactile)
@@ -36,7 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
 # pipeline: collect / train / eval / demo / speed
 # ---------------------------------------------------------------------------------------------
 def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("collect", help="record demonstrations (scripted oracle in sim, or a person on the real cell)",
+    p = sub.add_parser("collect", help="record demonstrations (a scripted expert in sim, or a person on the real cell)",
                        description="Record demonstrations into --out: one .npz per episode plus meta.json. "
                                    "Rerun the same command to resume; whole episodes are never redone.")
     p.add_argument("--tasks", default=None, help="comma-separated tasks, or 'all' (default: all)")
@@ -49,7 +49,10 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--image-size", type=int, default=64, help="camera image height = width in sim")
     p.add_argument("--sim-set", action="append", default=[], metavar="KEY=VALUE",
                    help="simulator setting (a sim.SimConfig field), e.g. pose_scale=0; eval reuses it")
-    p.add_argument("--env", choices=("sim", "real"), default="sim", help="simulator oracle, or a person on the real cell")
+    p.add_argument("--expert", default="tactile",
+                   help="sim teacher: tactile (decides from what the policy observes), oracle (reads the hidden "
+                        "variable) or nominal (assumes its nominal value) (default: %(default)s)")
+    p.add_argument("--env", choices=("sim", "real"), default="sim", help="a simulator expert, or a person on the real cell")
     p.add_argument("--robot", default="configs/robot.yaml", help="robot config for --env real")
     p.add_argument("--mode", choices=("freedrive", "external"), default="freedrive",
                    help="--env real: the person moves the arm in freedrive, or an external rig (e.g. GELLO) drives it")
@@ -83,6 +86,10 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--condition", default="normal", help=" | ".join(CONDITIONS))
     p.add_argument("--seed", type=int, default=None, help="first evaluation seed (default: eval.seed of the checkpoint)")
     p.add_argument("--replan", type=int, default=None, help="query the policy every N steps (default: eval.replan)")
+    p.add_argument("--ensemble", type=float, default=None,
+                   help="temporal ensembling weight m, as ACT's exp(-m i) (0: off; default: eval.ensemble)")
+    p.add_argument("--noise", choices=("fresh", "fixed"), default=None,
+                   help="a new flow-noise draw per query, or the same draw all episode (default: eval.noise)")
     p.add_argument("--record", default=None, metavar="DIR", help="write one GIF per episode here")
     p.add_argument("--out", default=None, help="results folder (default: beside the checkpoint, eval_<condition>)")
     p.add_argument("--env", choices=("sim", "real"), default="sim")
@@ -154,7 +161,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         sim_config[key[0]] = value
     summary = collect.collect(tasks, args.episodes, args.out, workers=args.workers, seed=args.seed,
                               condition=args.condition, image_size=args.image_size, progress=not args.no_progress,
-                              sim_config=sim_config or None)
+                              sim_config=sim_config or None, expert=args.expert)
     print(format_table(["task", "episodes", "attempts", "expert"],
                        [[task, r["episodes"], r["attempts"], f"{r['success_rate']:.0%}"] for task, r in summary["tasks"].items()]))
     print(f"{summary['successes_run']} new episodes in {summary['seconds']:.0f} s "
@@ -207,6 +214,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             return robot.RealEnv(rcfg, task=task, dry_run=args.dry_run, yes=args.yes)
     res = evaluate.evaluate(args.ckpt, tasks, args.trials, out, condition=args.condition,
                             seed=args.seed, record_dir=args.record, device=args.device, replan=args.replan,
+                            ensemble=args.ensemble, noise=args.noise,
                             make_env=make_env, progress=not args.no_progress)
     print(evaluate.results_table([res]))
     print(f"results: {out}/results.json, episodes: {out}/episodes.jsonl")

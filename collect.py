@@ -1,8 +1,12 @@
-"""collect: the scripted oracle expert of the simulator records demonstrations into a data folder.
+"""collect: a scripted expert of the simulator records demonstrations into a data folder.
 
 The episode files and meta.json it writes are the format of data.py; `train` reads them from there.
 
 Design choices:
+- The teacher is `tactile` by default: every decision of that script rests on what the policy
+  observes (images, state, the pads), so a policy can learn it. The `oracle` reads the hidden
+  variable itself and `nominal` ignores it; both stay available for comparisons. Every teacher
+  makes DART detours (tasks.Expert), and the teacher is recorded per episode and in meta.json.
 - Attempt j of a task uses the seed `attempt_seed(seed, task, j)`; attempts are handed out in order
   of j and never more than the episodes still missing, so the kept episodes are the first successful
   attempts whatever the number of workers. Failed attempts go to `attempts.jsonl` and are not
@@ -32,6 +36,7 @@ from tqdm import tqdm
 
 import sim
 from common import CONDITIONS, TASKS, UserError, append_jsonl, to_dict
+from tasks import MODES
 from data import (ARRAY_KEYS, FORMAT_VERSION, FPS, META_NAME, check_format_version, episode_name, load_episode,
                   make_episode, save_episode, write_metadata)
 
@@ -54,9 +59,10 @@ def attempt_seed(seed: int, task: str, attempt: int) -> int:
     return seed * 10 * ATTEMPTS_PER_TASK + TASKS.index(task) * ATTEMPTS_PER_TASK + attempt
 
 
-def record_attempt(env: Any, expert: Any, task: str, seed: int) -> dict:
+def record_attempt(env: Any, expert: Any, task: str, seed: int, teacher: str) -> dict:
     """Roll the expert out once from `seed`; the episode pairs the observation at t with the expert's action
-    at t: the one applied, or its `label` where the expert records another (the oracle's DART detours)."""
+    at t: the one applied, or its `label` where the expert records another (its DART detours).
+    `teacher` names the expert in the episode file."""
     obs, info = env.reset(seed=seed)
     expert.reset()
     instruction = str(obs["instruction"])
@@ -73,14 +79,14 @@ def record_attempt(env: Any, expert: Any, task: str, seed: int) -> dict:
         if terminated or truncated:
             break
     return make_episode(frames, task=task, instruction=instruction, seed=seed,
-                        success=bool(info.get("success", False)), env="sim")
+                        success=bool(info.get("success", False)), env="sim", expert=teacher)
 
 
 class _AttemptRunner:
     """Runs attempts in one process, keeping the env of the current task (closed when the task changes)."""
 
-    def __init__(self, factory: Callable, condition: str, image_size: int, out: Path):
-        self.factory, self.condition, self.image_size, self.out = factory, condition, image_size, out
+    def __init__(self, factory: Callable, condition: str, image_size: int, out: Path, teacher: str):
+        self.factory, self.condition, self.image_size, self.out, self.teacher = factory, condition, image_size, out, teacher
         self.task, self.env, self.expert = None, None, None
 
     def run(self, job: tuple[str, int, int]) -> dict:
@@ -89,7 +95,7 @@ class _AttemptRunner:
             self.close()
             self.env, self.expert = self.factory(task, self.condition, self.image_size)
             self.task = task
-        ep = record_attempt(self.env, self.expert, task, seed)
+        ep = record_attempt(self.env, self.expert, task, seed, self.teacher)
         name = None
         if ep["success"]:
             name = episode_name(task, seed)
@@ -105,9 +111,10 @@ class _AttemptRunner:
         self.task, self.env, self.expert = None, None, None
 
 
-def _worker_main(jobs: Any, results: Any, factory: Callable, condition: str, image_size: int, out: Path) -> None:
+def _worker_main(jobs: Any, results: Any, factory: Callable, condition: str, image_size: int, out: Path,
+                 teacher: str) -> None:
     """Entry point of a collect worker process: attempts in, ("ok" | "user" | "error", payload) out."""
-    runner = _AttemptRunner(factory, condition, image_size, out)
+    runner = _AttemptRunner(factory, condition, image_size, out, teacher)
     try:
         while (job := jobs.get()) is not None:
             try:
@@ -208,8 +215,9 @@ def _read_attempt_log(path: Path) -> list[dict]:
 def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers: int = 1, seed: int = 0,
             condition: str = "normal", image_size: int = 64, progress: bool = True,
             env_factory: Callable[[str, str, int], tuple[Any, Any]] = sim.env_and_expert,
-            max_attempts_factor: int = 3, sim_config: dict | None = None) -> dict:
-    """Record `episodes` successful oracle demonstrations of each task into `out` and write meta.json.
+            max_attempts_factor: int = 3, sim_config: dict | None = None, expert: str = "tactile") -> dict:
+    """Record `episodes` successful demonstrations of `expert` (tasks.MODES) for each task into `out`
+    and write meta.json.
 
     Resumable: episode files already in `out` count, failed attempts logged in attempts.jsonl are not
     retried. At most `max_attempts_factor * episodes` attempts are made per task; a task that stays
@@ -230,14 +238,18 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
     if image_size < 8:
         raise UserError(f"--image-size must be >= 8, got {image_size}.")
     sim_changed: dict = {}
+    if not isinstance(expert, str) or not expert:
+        raise UserError(f"--expert must name a teacher, got {expert!r}.")
     if env_factory is sim.env_and_expert:
+        if expert not in MODES:
+            raise UserError(f"unknown expert '{expert}'; choose from {', '.join(MODES)}.")
         if condition not in CONDITIONS:
             raise UserError(f"unknown condition '{condition}'; the conditions are {', '.join(CONDITIONS)}.")
         if sim_config:  # a bad key fails here, before any folder is made
             sc, default = to_dict(sim.config_from(sim_config)), to_dict(sim.SimConfig())
             # recorded: only the fields that differ from the defaults, as JSON reads them back
             sim_changed = json.loads(json.dumps({k: v for k, v in sorted(sc.items()) if v != default[k]}))
-            env_factory = functools.partial(sim.env_and_expert, sim_config=dict(sim_config))
+        env_factory = functools.partial(sim.env_and_expert, sim_config=dict(sim_config or {}), expert=expert)
     elif sim_config:
         raise UserError("sim_config only applies to the simulator; pass it without a custom env_factory.")
     out = Path(out)
@@ -248,7 +260,7 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
     if cap > ATTEMPTS_PER_TASK:
         raise UserError(f"--episodes {episodes} is too many; at most {ATTEMPTS_PER_TASK // max_attempts_factor} a task.")
     # meta.json is written first with finished=false, so a resumed run cannot mix settings either.
-    settings = {"env": "sim", "seed": seed, "condition": condition, "image_size": image_size, "expert": "oracle"}
+    settings = {"env": "sim", "seed": seed, "condition": condition, "image_size": image_size, "expert": expert}
     if sim_changed:  # recorded only when some field differs from the defaults
         settings["sim"] = sim_changed
     old = _read_meta_raw(out)
@@ -290,7 +302,7 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
     n_run = n_ok = 0
     env_config = old.get("sim_config") if old else None
     t0 = time.perf_counter()
-    args = (env_factory, condition, image_size, out)
+    args = (env_factory, condition, image_size, out, expert)
     pool: _InlinePool | _ProcessPool | None = None  # started at the first attempt: a finished run starts nothing
     try:
         pending = 0
@@ -328,7 +340,7 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
             steps = log.get((t, j), {}).get("steps")
             if steps is None:  # file from a run whose log was lost
                 steps = int(load_episode(out / episode_name(t, s), keys=("state",))["state"].shape[0])
-            new.append({"file": episode_name(t, s), "task": t, "seed": s, "attempt": j, "steps": steps})
+            new.append({"file": episode_name(t, s), "task": t, "seed": s, "attempt": j, "steps": steps, "expert": expert})
     per_task = dict((old or {}).get("tasks", {}))
     for t in tasks:
         tried = sorted(set(succeeded[t]) | failed[t])
@@ -354,7 +366,7 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
     short = [t for t in tasks if per_task[t]["episodes"] < episodes]
     if short:
         t = short[0]
-        raise UserError(f"the oracle expert succeeded in only {per_task[t]['episodes']} of {per_task[t]['attempts']} "
+        raise UserError(f"the {expert} expert succeeded in only {per_task[t]['episodes']} of {per_task[t]['attempts']} "
                         f"attempts on task '{t}' (cap {cap}); the episodes so far are kept in '{out}', "
                         f"check the simulator or ask for fewer --episodes.")
     return summary

@@ -9,6 +9,7 @@
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Sequence
@@ -155,10 +156,14 @@ class EvalConfig:
     replan: int = 10  # query the policy every `replan` steps and execute its chunk in between
     trials: int = 20
     seed: int = 1_000_000_000  # evaluation seeds start here; `collect` seeds (seed·10⁶ + …) stay below it for --seed < 1000
+    ensemble: float = 0.0  # temporal ensembling weight m (ACT: 0.01); 0 executes the newest chunk as it is
+    noise: Literal["fresh", "fixed"] = "fresh"  # a new flow-noise draw per query, or the episode's draw every time
 
     def __post_init__(self) -> None:
         if self.replan < 1:
             raise ValueError(f"replan {self.replan} must be at least 1")
+        if not (math.isfinite(self.ensemble) and self.ensemble >= 0):
+            raise ValueError(f"ensemble {self.ensemble} must be a finite number >= 0")
 
 
 @dataclass

@@ -36,13 +36,14 @@ import numpy as np
 
 from common import UserError, atomic_path, atomic_write_text
 
-FORMAT_VERSION = 3  # of the episode files and meta.json; files of any other version are refused
+FORMAT_VERSION = 4  # of the episode files and meta.json; files of any other version are refused
 FPS = 60  # control rate of the sim and of the paper's demonstrations
 META_NAME = "meta.json"
 CACHE_NAME = ".cache"  # folder beside the episodes holding the decompressed training cache
 JOINTS = 6  # action layout of sim.py and robot.py: 6 joint targets, then the gripper
 ARRAY_KEYS = ("images", "state", "actions", "tactile")
-SCALAR_KEYS = ("task", "instruction", "seed", "success", "env", "interrupted", "format_version")
+SCALAR_KEYS = ("task", "instruction", "seed", "success", "env", "expert", "interrupted", "format_version")
+HUMAN = "human"  # the `expert` of demonstrations a person recorded on the real cell
 
 
 # ---------------------------------------------------------------------------------------------
@@ -84,7 +85,7 @@ def episode_problem(ep: dict, keys: Sequence[str] = ARRAY_KEYS) -> str | None:
         return f"'images' should be [T, cameras, 3, height, width], got {ep['images'].shape}"
     if len(lengths) > 1 or 0 in lengths:
         return f"arrays have lengths {sorted(lengths)}; they must share one length >= 1"
-    for k, kind in (("task", str), ("instruction", str), ("env", str), ("seed", int), ("format_version", int),
+    for k, kind in (("task", str), ("instruction", str), ("env", str), ("expert", str), ("seed", int), ("format_version", int),
                     ("success", bool), ("interrupted", bool)):
         if not isinstance(ep[k], kind) or (kind is int and isinstance(ep[k], bool)):
             return f"'{k}' should be a {kind.__name__}, got {ep[k]!r}"
@@ -96,8 +97,9 @@ def episode_problem(ep: dict, keys: Sequence[str] = ARRAY_KEYS) -> str | None:
 
 
 def make_episode(frames: dict[str, Sequence[np.ndarray]], *, task: str, instruction: str, seed: int, success: bool,
-                 env: str, interrupted: bool = False) -> dict:
+                 env: str, expert: str, interrupted: bool = False) -> dict:
     """The episode dict of the file format from per-step frames, for every recorder (sim and real).
+    `expert` names the teacher: a scripted controller of tasks.MODES, or HUMAN.
 
     frames: {"images": T x [V, C, Hi, Wi] uint8, "state": T x [S], "actions": T x [A], "tactile": T x [F, 7, 4]},
     where action t is the one recorded for observation t. Stacked to [T, ...]; a malformed episode is a
@@ -107,7 +109,7 @@ def make_episode(frames: dict[str, Sequence[np.ndarray]], *, task: str, instruct
     for k in ("state", "actions", "tactile"):
         ep[k] = np.stack(frames[k]).astype(np.float32, copy=False)  # [T, S] / [T, A] / [T, F, 7, 4]
     ep.update(task=str(task), instruction=str(instruction), seed=int(seed), success=bool(success), env=str(env),
-              interrupted=bool(interrupted), format_version=FORMAT_VERSION)
+              expert=str(expert), interrupted=bool(interrupted), format_version=FORMAT_VERSION)
     problem = episode_problem(ep)
     if problem:
         raise ValueError(f"episode of {task}, seed {seed}, is malformed: {problem}")
@@ -196,6 +198,11 @@ def read_metadata(folder: str | os.PathLike, require_finished: bool = True) -> d
         raise UserError(f"collection into '{folder}' did not finish; rerun the same collect command to finish it.")
     if not meta["episodes"]:
         raise UserError(f"data folder '{folder}' holds no demonstrations; {hint}.")
+    experts = sorted({str(e.get("expert")) for e in meta["episodes"]})
+    if len(experts) > 1:
+        raise UserError(f"data folder '{folder}' mixes demonstrations of the teachers {', '.join(experts)}; "
+                        f"collect each teacher into its own folder and train on one.")
+    meta["expert"] = experts[0]
     for e in meta["episodes"]:
         if not (folder / e["file"]).is_file():
             raise UserError(f"episode file '{folder / e['file']}' listed in {META_NAME} is missing; "
@@ -227,7 +234,8 @@ def index_folder(folder: str | os.PathLike, env: str, fps: float, settings: dict
     for f in sorted(folder.glob("*.npz")):
         ep = load_episode(f, keys=("state", "actions", "tactile"))
         if ep["success"] and not ep["interrupted"]:
-            eps.append({"file": f.name, "task": ep["task"], "seed": ep["seed"], "steps": int(ep["state"].shape[0])})
+            eps.append({"file": f.name, "task": ep["task"], "seed": ep["seed"], "steps": int(ep["state"].shape[0]),
+                        "expert": ep["expert"]})
             first = first or f
     if first is None:
         raise UserError(f"'{folder}' holds no successful demonstrations; record some first.")

@@ -39,12 +39,24 @@ class Policy:
     normalizes the state with the checkpoint's statistics, queries the model every `replan` steps
     and executes the first `replan` actions of each chunk. With a forecaster it also keeps the
     forecasts it made, for the forecast MAE.
+
+    Two ways to make successive chunks agree (`EvalConfig`):
+    - `ensemble` m > 0: temporal ensembling (ACT, Zhao et al. 2023): the action at step t is the mean
+      of every stored chunk's prediction for t, the i-th oldest weighted exp(−m·i).
+    - `noise: fixed`: every query starts the flow from the same noise draw (the episode's), so that
+      chunks differ only where the observation does; `fresh` draws new noise per query (π0).
     """
 
-    def __init__(self, model: ForeTacVLA, normalizer: data.Normalizer, replan: int, device: torch.device, seed: int = 0):
+    def __init__(self, model: ForeTacVLA, normalizer: data.Normalizer, replan: int, device: torch.device, seed: int = 0,
+                 ensemble: float = 0.0, noise: str = "fresh"):
         if not 1 <= replan <= model.cfg.horizon:
             raise UserError(f"replan {replan} must lie between 1 and the model's chunk horizon {model.cfg.horizon}.")
+        if not (math.isfinite(ensemble) and ensemble >= 0):
+            raise UserError(f"ensemble {ensemble} must be a finite number >= 0 (0 turns temporal ensembling off).")
+        if noise not in ("fresh", "fixed"):
+            raise UserError(f"noise '{noise}' must be 'fresh' or 'fixed'.")
         self.model, self.normalizer, self.replan, self.device = model.eval(), normalizer, replan, device
+        self.ensemble, self.noise = float(ensemble), noise
         self.gen = torch.Generator(device=device)
         self.seed = seed
         self.reset()
@@ -54,17 +66,20 @@ class Policy:
         return cls.from_loaded(*foretac.load_checkpoint(path, device), device, replan)
 
     @classmethod
-    def from_loaded(cls, model: ForeTacVLA, cfg: Config, ck: dict, device: torch.device, replan: int | None = None) -> "Policy":
-        """From the outputs of `foretac.load_checkpoint` (model, config, raw checkpoint)."""
-        return cls(model, data.Normalizer.from_state_dict(ck["normalizer"]), replan or cfg.eval.replan, device)
+    def from_loaded(cls, model: ForeTacVLA, cfg: Config, ck: dict, device: torch.device, replan: int | None = None,
+                    ensemble: float | None = None, noise: str | None = None) -> "Policy":
+        """From the outputs of `foretac.load_checkpoint` (model, config, raw checkpoint); None keeps cfg.eval's."""
+        e = cfg.eval
+        return cls(model, data.Normalizer.from_state_dict(ck["normalizer"]), e.replan if replan is None else replan, device,
+                   ensemble=e.ensemble if ensemble is None else ensemble, noise=e.noise if noise is None else noise)
 
     def reset(self, seed: int | None = None) -> None:
         self.history: deque = deque(maxlen=self.model.cfg.tactile_history)
-        self.chunk: np.ndarray | None = None
-        self.i = 0
+        self.chunks: deque = deque()  # (step of the query, chunk [H, A] in raw units), oldest first
         self.forecasts: list[tuple[int, np.ndarray]] = []  # (step, T̂ [O, F, 7, 4])
         self.t = 0
-        self.gen.manual_seed(self.seed if seed is None else seed)
+        self.episode_seed = self.seed if seed is None else seed
+        self.gen.manual_seed(self.episode_seed)
 
     def _remember(self, obs: dict) -> None:
         """Append this step's tactile frame to the K-frame history (the first frame fills it at reset)."""
@@ -85,17 +100,26 @@ class Policy:
 
     def act(self, obs: dict) -> np.ndarray:
         self._remember(obs)  # every step, so that the history has no gaps between queries
-        if self.chunk is None or self.i >= self.replan:
+        if self.t % self.replan == 0:
+            if self.noise == "fixed":
+                self.gen.manual_seed(self.episode_seed)
             with torch.inference_mode():
                 a, future = self.model.sample_with_forecast(self._batch(obs), generator=self.gen)  # [1, H, A], [1, O, F, 7, 4]
             if future is not None:
                 self.forecasts.append((self.t, future[0].cpu().numpy()))
-            self.chunk = self.normalizer.unnormalize_actions(a[0].cpu().numpy())  # [H, A] raw
+            chunk = self.normalizer.unnormalize_actions(a[0].cpu().numpy())  # [H, A] raw
             if self.model.cfg.delta_actions:  # joint targets were predicted relative to the current joints
-                self.chunk = data.from_delta(self.chunk, np.asarray(obs["state"], np.float32), data.JOINTS)
-            self.i = 0
-        action = self.chunk[self.i]
-        self.i += 1
+                chunk = data.from_delta(chunk, np.asarray(obs["state"], np.float32), data.JOINTS)
+            self.chunks.append((self.t, chunk))
+        while self.t - self.chunks[0][0] >= len(self.chunks[0][1]):  # chunks that end before t
+            self.chunks.popleft()
+        if self.ensemble > 0:
+            preds = np.stack([c[self.t - t0] for t0, c in self.chunks])  # [n, A], oldest first
+            w = np.exp(-self.ensemble * np.arange(len(preds)))  # [n]
+            action = (w[:, None] * preds).sum(0) / w.sum()
+        else:
+            t0, chunk = self.chunks[-1]
+            action = chunk[self.t - t0]
         self.t += 1
         return np.asarray(action, np.float64)
 
@@ -194,16 +218,19 @@ def write_gif(path: Path, frames: list, fps: int = 20, every: int = 3) -> None:
 
 def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str | Path, condition: str = "normal",
              seed: int | None = None, record_dir: str | Path | None = None, device: str = "auto",
-             replan: int | None = None, make_env: Callable | None = None, progress: bool = True) -> dict:
+             replan: int | None = None, make_env: Callable | None = None, progress: bool = True,
+             ensemble: float | None = None, noise: str | None = None) -> dict:
     """Closed-loop success of a checkpoint on `tasks` × `trials`; results appended as they come.
 
     `out_dir/episodes.jsonl` gets one line per finished episode; a rerun with the same arguments
     skips the episodes already there, so a crash loses at most the running one. Writes
     `out_dir/results.json` and returns the same dict.
     """
+    if trials < 1:
+        raise UserError(f"--trials must be at least 1, got {trials}.")
     dev = foretac.resolve_device(device)
     model, cfg, ck = foretac.load_checkpoint(ckpt, dev)
-    policy = Policy.from_loaded(model, cfg, ck, dev, replan)
+    policy = Policy.from_loaded(model, cfg, ck, dev, replan, ensemble, noise)
     base = cfg.eval.seed if seed is None else seed
     seeds = {task: [eval_seed(base, TASKS.index(task) if task in TASKS else ti, k) for k in range(trials)]
              for ti, task in enumerate(tasks)}
@@ -214,7 +241,8 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
     sim_cfg = None
     if make_env is None and ck["extra"].get("sim_config") not in (None, "null"):
         sim_cfg = sim.config_from(json.loads(ck["extra"]["sim_config"]))
-    run_id = {"ckpt": str(ckpt), "ckpt_step": int(ck["step"]), "condition": condition, "replan": policy.replan}
+    run_id = {"ckpt": str(ckpt), "ckpt_step": int(ck["step"]), "condition": condition, "replan": policy.replan,
+              "ensemble": policy.ensemble, "noise": policy.noise}
     out = Path(out_dir)
     log = out / "episodes.jsonl"
     done = {}
@@ -278,6 +306,11 @@ def summarize(rows: list[dict], tasks: Sequence[str], variant: str, condition: s
     lo, hi = wilson(k, n)
     res = {"variant": variant, "condition": condition, "ckpt": ckpt, "tasks": per_task,
            "average": {"successes": k, "trials": n, "rate": k / max(1, n), "ci95": [round(lo, 4), round(hi, 4)]}}
+    failures = {}  # task -> {reason: episodes}, from info["failure"] (older logs without it count as "unknown")
+    for task in tasks:
+        reasons = [r.get("info", {}).get("failure") or "unknown" for r in rows if r["task"] == task and not r["success"]]
+        failures[task] = {why: reasons.count(why) for why in sorted(set(reasons), key=lambda w: (-reasons.count(w), w))}
+    res["failures"] = failures
     fm = [(r["forecast_mae"], r["forecast_n"]) for r in rows if r.get("forecast_mae")]
     if fm:
         w = np.array([n for _, n in fm], np.float64)
@@ -288,7 +321,8 @@ def summarize(rows: list[dict], tasks: Sequence[str], variant: str, condition: s
 
 def results_table(results: Sequence[dict]) -> str:
     """A Table-I-like text table: successes/trials per task and the average, each with its 95 % Wilson
-    interval on the row below; then the forecast MAE of each result, one line per kind."""
+    interval on the row below; then the forecast MAE of each result, one line per kind, and why its
+    failed episodes failed (`info["failure"]`)."""
     tasks = list(results[0]["tasks"])
 
     def ci(cell: dict) -> str:
@@ -306,4 +340,8 @@ def results_table(results: Sequence[dict]) -> str:
                 n = f.get("windows", f.get("forecasts"))
                 notes.append(f"{r['variant']} ({r['condition']}): forecast MAE on {what}: {f['mean']:.2e} (+5/+10/+15/+20: "
                              + ", ".join(f"{x:.2e}" for x in f["per_horizon"]) + f"; {n} {unit})")
+        fails = "; ".join(f"{t} " + ", ".join(f"{n} {why}" for why, n in r["failures"][t].items())
+                          for t in tasks if r.get("failures", {}).get(t))
+        if fails:
+            notes.append(f"{r['variant']} ({r['condition']}): failures: {fails}")
     return "\n".join([format_table(["variant", "condition", *tasks, "average"], rows, left=2), *notes])

@@ -35,7 +35,8 @@ from foretac import ForeTacVLA
 # =============================================================================================
 DEMO = {  # a setting small enough for a few CPU minutes that still runs every stage; README, `demo`
     "tasks": TASKS,
-    "episodes": 20,  # oracle demonstrations per task
+    "episodes": 20,  # demonstrations per task
+    "expert": "tactile",  # the teacher: decides only from what the policy observes (collect.py)
     "steps": 3000,  # optimizer steps at batch 32 with the default model
     "trials": 10,  # evaluation rollouts per task
     "variant": "foretac",
@@ -51,9 +52,10 @@ def demo(out_dir: str | Path, device: str = "auto", settings: dict | None = None
     s = {**DEMO, **(settings or {})}
     out = Path(out_dir)
     t0 = time.perf_counter()
-    print(f"[1/3] collecting {s['episodes']} oracle demonstrations per task for {', '.join(s['tasks'])} -> {out / 'data'}")
+    print(f"[1/3] collecting {s['episodes']} {s['expert']} demonstrations per task for {', '.join(s['tasks'])} "
+          f"-> {out / 'data'}")
     collect.collect(s["tasks"], s["episodes"], out / "data", workers=2, seed=0, progress=progress,
-                    sim_config=s.get("sim") or None)
+                    sim_config=s.get("sim") or None, expert=s["expert"])
     run = out / s["variant"]
     cfg = load_config(Path(__file__).with_name("configs") / "default.yaml",
                       [f"model.variant={s['variant']}", f"train.steps={s['steps']}", f"device={device}",

@@ -293,4 +293,4 @@ def _episode(frames: dict[str, list], task: str, instruction: str, index: int, s
     steps = {"images": frames["images"][:T], "state": frames["state"][:T], "actions": command[1:],
              "tactile": frames["tactile"][:T]}  # T x [V, C, Hi, Wi], T x [S], [T, A], T x [F, 7, 4]
     return data.make_episode(steps, task=task, instruction=instruction, seed=index, success=success, env="real",
-                             interrupted=interrupted)
+                             expert=data.HUMAN, interrupted=interrupted)

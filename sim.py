@@ -543,7 +543,7 @@ class Env:
         success = t.success()
         terminated = bool(success or t.failed)
         truncated = bool(not terminated and self.steps >= self.max_steps)
-        return self._observe(), float(success), terminated, truncated, self._info(success, clipped)
+        return self._observe(), float(success), terminated, truncated, self._info(success, clipped, terminated or truncated)
 
     # -- observing -------------------------------------------------------------------------
     def joint_state(self) -> np.ndarray:
@@ -582,10 +582,12 @@ class Env:
             obs["images"] = imgs
         return obs
 
-    def _info(self, success: bool, clipped: int) -> dict:
+    def _info(self, success: bool, clipped: int, done: bool = False) -> dict:
+        """`failure`: at the last step of an unsuccessful episode, why (one of the task's FAILURES); else None."""
         t = self.task
         return {"success": bool(success), "failed": bool(t.failed), "clipped": clipped,
-                "clipped_total": self.clipped_total, "steps": self.steps}
+                "clipped_total": self.clipped_total, "steps": self.steps,
+                "failure": t.failure() if done and not success else None}
 
     def close(self) -> None:
         """Disconnect from PyBullet and remove the temporary URDF."""
@@ -595,12 +597,13 @@ class Env:
         self._tmp.cleanup()
 
 
-def env_and_expert(task: str, condition: str, image_size: int, sim_config: dict | None = None) -> tuple[Env, Expert]:
-    """The rendering env of `task` and its oracle expert, for recording demonstrations; `sim_config`
-    overrides `SimConfig` fields (see `config_from`). Module-level, so collect's worker processes can
-    receive it by reference."""
+def env_and_expert(task: str, condition: str, image_size: int, sim_config: dict | None = None,
+                   expert: str = "tactile") -> tuple[Env, Expert]:
+    """The rendering env of `task` and its scripted `expert` (one of MODES, with DART detours), for
+    recording demonstrations; `sim_config` overrides `SimConfig` fields (see `config_from`).
+    Module-level, so collect's worker processes can receive it by reference."""
     env = Env(task, condition=condition, image_size=image_size, render=True, config=config_from(sim_config))
-    return env, Expert(env, "oracle")
+    return env, Expert(env, expert)
 
 
 
@@ -608,13 +611,14 @@ def env_and_expert(task: str, condition: str, image_size: int, sim_config: dict 
 # success table and speed benchmark
 # ---------------------------------------------------------------------------------------------
 def run_episode(env: Env, policy: Callable[[dict], np.ndarray], seed: int) -> dict:
-    """Run one episode of `policy` from `env.reset(seed)`; returns {"success", "failed", "steps"}."""
+    """Run one episode of `policy` from `env.reset(seed)`; returns {"success", "failed", "failure", "steps"}."""
     obs, info = env.reset(seed=seed)
     for _ in range(env.max_steps):
         obs, _, terminated, truncated, info = env.step(policy(obs))
         if terminated or truncated:
             break
-    return {"success": bool(info["success"]), "failed": bool(info["failed"]), "steps": int(info["steps"])}
+    return {"success": bool(info["success"]), "failed": bool(info["failed"]), "failure": info.get("failure"),
+            "steps": int(info["steps"])}
 
 
 def run_experts(tasks=TASKS, modes=MODES, conditions=("normal",), trials: int = 20, seed: int = 0,

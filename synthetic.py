@@ -40,7 +40,8 @@ def make_dataset(folder: str | Path, episodes_per_task: int = 2, steps: int = 40
             images = rng.integers(0, 256, (steps, 2, 3, image_size, image_size), dtype=np.uint8)  # [T, V, C, Hi, Wi]
             data.save_episode(folder / data.episode_name(task, s), {
                 "images": images, "state": state, "actions": actions, "tactile": tactile, "task": task,
-                "instruction": f"do the {task} task", "seed": s, "success": True, "env": "sim", "interrupted": False})
+                "instruction": f"do the {task} task", "seed": s, "success": True, "env": "sim", "expert": "tactile",
+                "interrupted": False})
     data.index_folder(folder, env="sim", fps=60)
     return folder
 

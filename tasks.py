@@ -181,6 +181,17 @@ class Task:
     def success(self) -> bool:
         raise NotImplementedError
 
+    FAILURES: tuple[str, ...] = ()  # every reason `failure` can give, in the order tables list them
+
+    def failure(self) -> str:
+        """Why the episode has not succeeded (one of `FAILURES`), judged from the scene as it is now."""
+        raise NotImplementedError
+
+    def _held(self, body: int) -> bool:
+        """True while `body` touches both fingers (it is in the grasp)."""
+        env = self.env
+        return all(_contact_force(self.cid, env.robot, body, f) > 0 for f in env.finger_links)
+
     def keep_out(self) -> list[tuple[float, float, float]]:
         """(x, y, radius) discs clutter must avoid."""
         return []
@@ -227,6 +238,15 @@ class PegTask(Task):
         p = _pos(self.cid, self.peg)
         inside = np.all(np.abs(p[:2] - self.true_xy) < self.PEG_HALF[0] + self.cfg.peg_clearance + 0.002)
         return bool(inside and p[2] - self.PEG_HALF[2] <= self.Z_TOP - self.cfg.peg_depth)
+
+    FAILURES = ("peg dropped", "peg jammed in the hole", "peg missed the hole")
+
+    def failure(self):
+        p = _pos(self.cid, self.peg)
+        if not self._held(self.peg):
+            return "peg dropped"
+        over = np.all(np.abs(p[:2] - self.true_xy) < self.PEG_HALF[0] + self.cfg.peg_clearance + 0.002)
+        return "peg jammed in the hole" if over else "peg missed the hole"
 
     def keep_out(self):
         return [(self.true_xy[0], self.true_xy[1], 0.12), (self.start_tcp[0], self.start_tcp[1], 0.08)]
@@ -286,6 +306,20 @@ class ChipTask(Task):
         inside = abs(p[0] - t[0]) < self.TRAY_INNER[0] and abs(p[1] - t[1]) < self.TRAY_INNER[1]
         touching = _contact_force(self.cid, self.env.robot, self.chip) > 0
         return bool(inside and p[2] < self.FLOOR + 0.02 and not touching)
+
+    FAILURES = ("chip broken", "chip not picked up", "chip dropped", "chip not released", "chip not placed in time")
+
+    def failure(self):
+        if self.broken:
+            return "chip broken"
+        p = _pos(self.cid, self.chip)
+        t = self.visible["tray_xy"]
+        in_tray = abs(p[0] - t[0]) < self.TRAY_INNER[0] and abs(p[1] - t[1]) < self.TRAY_INNER[1]
+        if self._held(self.chip):
+            return "chip not released" if in_tray else "chip not placed in time"
+        lifted = p[2] > self.CHIP_HALF[2] + 0.005
+        near_start = np.linalg.norm(p[:2] - self.visible["chip_xy"]) < 0.02
+        return "chip not picked up" if near_start and not lifted else "chip dropped"
 
     def keep_out(self):
         v = self.visible
@@ -347,6 +381,17 @@ class CapTask(Task):
 
     def success(self):
         return bool(self.released and self.cap_height() > self.cfg.cap_pitch * self.hidden["turns"] + 0.03)
+
+    FAILURES = ("cap still threaded", "cap dropped", "cap not lifted in time")
+
+    def failure(self):
+        if not self.released:
+            return "cap still threaded"
+        return "cap not lifted in time" if self._held_cap() else "cap dropped"
+
+    def _held_cap(self) -> bool:
+        env = self.env
+        return all(_contact_force(self.cid, env.robot, self.bottle, f, 1) > 0 for f in env.finger_links)
 
     def keep_out(self):
         xy = self.visible["bottle_xy"]
@@ -431,6 +476,13 @@ class WipeTask(Task):
     def success(self):
         return bool(not self.failed and self.wiped.mean() >= self.cfg.wipe_fraction)
 
+    FAILURES = ("board pressed too hard", "eraser dropped", "strip not wiped")
+
+    def failure(self):
+        if self.failed:
+            return "board pressed too hard"
+        return "strip not wiped" if self._held(self.eraser) else "eraser dropped"
+
     def keep_out(self):
         return [(self.visible["board_x"], self.visible["board_y"], 0.2), (self.start_tcp[0], self.start_tcp[1], 0.08)]
 
@@ -455,10 +507,10 @@ class Expert:
     YAW_RATE = 0.9 * math.pi  # rad/s of wrist rotation, under the 180 deg/s joint limit
     PERTURB_P, PERTURB_SIZE = 0.5, (0.01, 0.025)  # chance per free-space move, size (m) of a detour
 
-    def __init__(self, env: Env, mode: str):
+    def __init__(self, env: Env, mode: str, detours: bool = True):
         if mode not in MODES:
             raise ValueError(f"unknown expert mode {mode!r}; valid modes are {', '.join(MODES)}")
-        self.env, self.mode = env, mode
+        self.env, self.mode, self.detours = env, mode, detours
         self._episode = None
 
     def reset(self) -> None:
@@ -508,7 +560,7 @@ class Expert:
         dur = max(np.linalg.norm(p1 - p0) / speed, abs(y1 - y0) / self.YAW_RATE, 2 * self.dt)
         n = int(math.ceil(dur / self.dt))
         bump = None
-        if perturb and self.mode == "oracle" and n > 60 and self.rng.random() < self.PERTURB_P:
+        if perturb and self.detours and n > 60 and self.rng.random() < self.PERTURB_P:
             d = self.rng.normal(size=3)
             d[2] = abs(d[2]) * 0.3  # detours stay above the path, never into the table
             d *= self.rng.uniform(*self.PERTURB_SIZE) / np.linalg.norm(d)

@@ -228,6 +228,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
     def save(path: Path, at: int) -> None:
         extra = {"best_val": best, "variant": m.variant, "data": str(data_dir), "data_seeds": data_seeds,
                  "sim_config": json.dumps(meta.get("sim_config")), "condition": str(meta.get("condition")),
+                 "expert": meta["expert"],
                  "train_files": [str(f) for f in train_files], "val_files": [str(f) for f in val_files]}
         foretac.save_checkpoint(path, model, cfg, norm_state, at, opt.state_dict(), extra)
 

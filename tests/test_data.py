@@ -87,7 +87,7 @@ def make_episode(T: int = 6, seed: int = 0, task: str = "peg", size: int = IMG) 
             "actions": rng.normal(size=(T, 7)).astype(np.float32),
             "tactile": rng.random((T, 2, 7, 4), dtype=np.float32),
             "task": task, "instruction": f"do {task}", "seed": seed, "success": True, "env": "sim",
-            "interrupted": False}
+            "expert": "tactile", "interrupted": False}
 
 
 def episodes_equal(a: Path, b: Path) -> bool:
@@ -556,9 +556,9 @@ def test_record_attempt_records_the_expert_label_and_executes_the_action():
             return a
 
     env = FakeEnv("peg")
-    ep = collect.record_attempt(env, LabellingExpert(env), "peg", seed=3)
+    ep = collect.record_attempt(env, LabellingExpert(env), "peg", seed=3, teacher="tactile")
     env2 = FakeEnv("peg")
-    ep2 = collect.record_attempt(env2, FakeExpert(env2), "peg", seed=3)
+    ep2 = collect.record_attempt(env2, FakeExpert(env2), "peg", seed=3, teacher="tactile")
     assert np.allclose(ep["actions"], ep2["actions"] + 1.0)  # recorded: the labels
     assert np.array_equal(ep["state"], ep2["state"])  # executed: the same actions, so the same states
 
@@ -604,3 +604,35 @@ def test_cli_sim_set_errors_exit_2(tmp_path, capsys):
         err = capsys.readouterr().err
         assert msg in err and err.count("\n") == 1, (args, err)
     assert not (tmp_path / "o").exists()
+
+
+def test_the_teacher_is_recorded_and_never_mixed(tmp_path):
+    """collect --expert: the teacher's name is in meta.json and every episode; a resume with another
+    teacher and a folder whose episodes name two teachers are refused."""
+    out = tmp_path / "demos"
+    run_collect(out, episodes=2, tasks=("peg",), expert="oracle")
+    meta = data.read_metadata(out)
+    assert meta["settings"]["expert"] == "oracle" and meta["expert"] == "oracle"
+    assert {e["expert"] for e in meta["episodes"]} == {"oracle"}
+    assert {data.load_episode(f)["expert"] for f in data.metadata_files(meta)} == {"oracle"}
+    with pytest.raises(UserError, match="expert='oracle'"):
+        run_collect(out, episodes=2, tasks=("peg",), expert="tactile")
+    raw = json.loads((out / data.META_NAME).read_text())
+    raw["episodes"][0]["expert"] = "tactile"
+    (out / data.META_NAME).write_text(json.dumps(raw))
+    with pytest.raises(UserError, match="mixes demonstrations of the teachers oracle, tactile"):
+        data.read_metadata(out)
+
+
+def test_the_default_factory_knows_only_the_scripted_teachers(tmp_path):
+    with pytest.raises(UserError, match="unknown expert 'psychic'"):
+        collect.collect(["peg"], 1, tmp_path / "o", expert="psychic", progress=False)
+    assert not (tmp_path / "o").exists()
+
+
+def test_real_recordings_name_a_human_teacher(tmp_path):
+    frames = {"images": [np.zeros((2, 3, 4, 4), np.uint8)] * 3, "state": [np.zeros(7, np.float32)] * 3,
+              "actions": [np.zeros(7, np.float32)] * 3, "tactile": [np.zeros((2, 7, 4), np.float32)] * 3}
+    ep = data.make_episode(frames, task="peg", instruction="x", seed=0, success=True, env="real", expert=data.HUMAN)
+    data.save_episode(tmp_path / "peg_000000.npz", ep)
+    assert data.index_folder(tmp_path, env="real", fps=60)["episodes"][0]["expert"] == "human"

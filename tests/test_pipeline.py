@@ -319,7 +319,10 @@ def test_policy_and_evaluate_resume(dataset, tmp_path):
     assert table[0].split() == ["variant", "condition", "peg", "chip", "average"]
     assert table[2].split() == ["foretac", "normal", "0/2", "0/2", "0.0%"]  # the line env never succeeds
     assert table[3].split()[-2:] == ["[0,", "49]"]  # Wilson interval of 0/4
-    assert len(table) == 6 and all("forecast MAE on" in line for line in table[4:])
+    assert len(table) == 7 and all("forecast MAE on" in line for line in table[4:6])
+    # the line env gives no info["failure"]: its failed episodes count as "unknown"
+    assert res["failures"] == {"peg": {"unknown": 2}, "chip": {"unknown": 2}}
+    assert table[6] == "foretac (normal): failures: peg 2 unknown; chip 2 unknown"
 
 
 def test_bench_trains_evaluates_and_reuses_finished_runs(dataset, tmp_path):
@@ -383,3 +386,72 @@ def test_demo_runs_every_stage_with_its_sim_settings(tmp_path):
     assert res["tasks"]["peg"]["trials"] == 1
     ck = foretac.read_checkpoint(tmp_path / "foretac" / "last.pt")
     assert json.loads(ck["extra"]["sim_config"])["pose_scale"] == pipeline.DEMO["sim"]["pose_scale"]
+
+
+class ChunkModel(torch.nn.Module):
+    """Stands in for ForeTacVLA in Policy: query q returns the chunk a[h, :] = 100 q + h (no forecaster)."""
+
+    def __init__(self, horizon: int = 6, history: int = 2):
+        super().__init__()
+        self.cfg = type("Cfg", (), {"horizon": horizon, "tactile_history": history, "delta_actions": False})()
+        self.queries = 0
+
+    def sample_with_forecast(self, batch, generator=None):
+        H = self.cfg.horizon
+        a = 100.0 * self.queries + torch.arange(H, dtype=torch.float32)[:, None].expand(H, 7)  # [H, A]
+        self.queries += 1
+        return a[None], None
+
+
+def _identity_normalizer() -> data.Normalizer:
+    return data.Normalizer(-np.ones(7), np.ones(7), -np.ones(7), np.ones(7), clip=1e9)
+
+
+def _obs() -> dict:
+    return {"images": np.zeros((2, 3, 8, 8), np.uint8), "instruction": "x", "state": np.zeros(7, np.float32),
+            "tactile": np.zeros((2, 7, 4), np.float32)}
+
+
+@pytest.mark.parametrize("replan, m", [(1, 0.01), (1, 0.5), (2, 0.1), (6, 0.3)])
+def test_temporal_ensembling_matches_a_naive_weighted_mean(replan, m):
+    """ACT's rule by hand: at step t, every chunk queried at t0 <= t < t0 + H predicts a[t - t0];
+    the i-th oldest gets weight exp(-m i)."""
+    H, steps = 6, 15
+    policy = evaluate.Policy(ChunkModel(H), _identity_normalizer(), replan, torch.device("cpu"), ensemble=m)
+    got = [policy.act(_obs())[0] for _ in range(steps)]
+    for t in range(steps):
+        starts = [t0 for t0 in range(0, t + 1, replan) if t - t0 < H]  # oldest first
+        preds = np.array([100.0 * (t0 // replan) + (t - t0) for t0 in starts])
+        w = np.exp(-m * np.arange(len(preds)))
+        assert got[t] == pytest.approx((w * preds).sum() / w.sum(), abs=1e-4)
+
+
+def test_without_ensembling_the_newest_chunk_runs_open_loop():
+    policy = evaluate.Policy(ChunkModel(6), _identity_normalizer(), 4, torch.device("cpu"))
+    got = [policy.act(_obs())[0] for _ in range(10)]
+    assert got == [0, 1, 2, 3, 100, 101, 102, 103, 200, 201]
+
+
+def test_fixed_noise_repeats_the_draw_and_fresh_noise_does_not(dataset, tmp_path):
+    ck = tmp_path / "run"
+    train.train(dataset, ck, smoke_cfg("train.steps=2"), progress=False)
+    chunks = {}
+    for noise in ("fixed", "fresh"):
+        policy = evaluate.Policy.from_checkpoint(ck / "last.pt", torch.device("cpu"), replan=1)
+        policy.noise = noise
+        policy.reset(seed=5)
+        obs = _obs() | {"images": np.zeros((2, 3, 32, 32), np.uint8), "instruction": "do the peg task"}
+        chunks[noise] = [policy.act(obs) for _ in range(2)] and [c for _, c in policy.chunks]
+    a, b = chunks["fixed"]
+    assert np.array_equal(a, b)  # same observation, same noise: the same chunk
+    a, b = chunks["fresh"]
+    assert not np.allclose(a, b)
+
+
+def test_policy_refuses_bad_settings():
+    model = ChunkModel(6)
+    for kw, match in (({"replan": 0}, "replan 0"), ({"replan": 7}, "replan 7"), ({"ensemble": -1.0}, "ensemble"),
+                      ({"ensemble": float("nan")}, "ensemble"), ({"noise": "sometimes"}, "noise")):
+        args = {"replan": 1} | kw
+        with pytest.raises(UserError, match=match):
+            evaluate.Policy(model, _identity_normalizer(), args.pop("replan"), torch.device("cpu"), **args)

@@ -327,16 +327,19 @@ def test_config_from_applies_overrides_and_names_bad_keys():
         sim.config_from({"pose_scale": -1.0})
 
 
-def test_env_and_expert_builds_a_rendering_oracle_and_pickles_by_reference():
+def test_env_and_expert_builds_a_rendering_teacher_and_pickles_by_reference():
     env, expert = sim.env_and_expert("peg", "low_light", 16, {"pose_scale": 0.0})
     try:
         assert env.render and env.condition == "low_light" and env.cfg == sim.SimConfig(pose_scale=0.0)
-        assert expert.env is env and expert.mode == "oracle"
+        assert expert.env is env and expert.mode == "tactile" and expert.detours  # collect's default teacher
         obs, _ = env.reset(seed=0)
         assert obs["images"].shape == (2, 3, 16, 16)
     finally:
         env.close()
     assert pickle.loads(pickle.dumps(sim.env_and_expert)) is sim.env_and_expert  # collect's workers get it
+    env, expert = sim.env_and_expert("cap", "normal", 16, None, expert="oracle")
+    env.close()
+    assert expert.mode == "oracle"
 
 
 def test_run_experts_table_shape():
@@ -401,3 +404,83 @@ def test_oracle_detours_are_executed_but_labelled_with_the_path():
         pytest.fail("no oracle detour in six peg episodes")
     finally:
         env.close()
+
+
+# -- failure reasons ---------------------------------------------------------------------------
+@pytest.mark.parametrize("task, why", [("peg", "peg missed the hole"), ("chip", "chip not picked up"),
+                                       ("cap", "cap still threaded"), ("wipe", "strip not wiped")])
+def test_doing_nothing_fails_for_the_reason_it_should(task, why):
+    env = sim.Env(task, render=False)
+    try:
+        r = run(env, lambda obs: hold_action(env), 2)
+        assert not r["success"] and r["failure"] == why
+        assert why in env.task.FAILURES
+    finally:
+        env.close()
+
+
+def test_opening_the_gripper_drops_the_peg_and_a_success_has_no_failure():
+    env = sim.Env("peg", render=False)
+    try:
+        r = run(env, lambda obs: np.append(env.q_target, 0.0), 2)
+        assert r["failure"] == "peg dropped"
+        expert = tasks.Expert(env, "oracle")
+        obs, info = env.reset(seed=2)
+        assert info["failure"] is None
+        expert.reset()
+        done = False
+        while not done:
+            obs, _, term, trunc, info = env.step(expert.act(obs))
+            done = term or trunc
+        assert info["success"] and info["failure"] is None
+    finally:
+        env.close()
+
+
+# -- the teacher decides from what the policy observes ------------------------------------------
+@pytest.mark.parametrize("task", TASKS)
+def test_tactile_teacher_acts_alike_until_the_observations_differ(task):
+    """Two episodes that differ only in the hidden variable (objects at fixed places): as long as every
+    observation so far is the same, the tactile and nominal teachers give the same action; the oracle,
+    which reads the hidden variable, does not (on peg it heads for the true hole from the start)."""
+    cfg = sim.SimConfig(pose_scale=0.0)
+    envs = [sim.Env(task, render=False, config=cfg) for _ in range(2)]
+    try:
+        hidden = []
+        for mode in ("tactile", "nominal", "oracle"):
+            experts = [tasks.Expert(e, mode, detours=False) for e in envs]
+            obs = [e.reset(seed=s)[0] for e, s in zip(envs, (11, 12))]
+            hidden.append([dict(e.task.hidden) for e in envs])
+            same_obs, differed = 0, False
+            for _ in range(envs[0].max_steps):
+                if not all(np.array_equal(obs[0][k], obs[1][k]) for k in ("state", "tactile")):
+                    break
+                a = [x.act(o) for x, o in zip(experts, obs)]
+                if not np.array_equal(a[0], a[1]):
+                    differed = True
+                    break
+                same_obs += 1
+                obs = [e.step(act)[0] for e, act in zip(envs, a)]
+            if mode == "oracle":
+                assert differed or task != "peg"
+            else:
+                assert not differed, f"{mode} acted differently on identical observations at step {same_obs}"
+                assert same_obs > 10  # the comparison covered the approach, not just the first step
+        assert hidden[0][0] != hidden[0][1]  # the two seeds do differ in the hidden variable
+    finally:
+        for e in envs:
+            e.close()
+
+
+def test_hidden_variables_are_invisible_to_the_cameras():
+    """With objects at fixed places, two seeds with different hidden variables render the same images."""
+    cfg = sim.SimConfig(pose_scale=0.0)
+    for task in TASKS:
+        env = sim.Env(task, image_size=32, config=cfg)
+        try:
+            a = env.reset(seed=11)[0]["images"].copy()
+            ha = dict(env.task.hidden)
+            b = env.reset(seed=12)[0]["images"]
+            assert ha != env.task.hidden and np.array_equal(a, b), task
+        finally:
+            env.close()
