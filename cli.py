@@ -151,14 +151,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         meta = data.index_folder(args.out, env="real", fps=cfg.control_hz)
         print(f"{len(meta['episodes'])} successful demonstrations indexed in {args.out}/{data.META_NAME}")
         return 0
-    sim_config = {}
-    for item in args.sim_set:
-        if "=" not in item:
-            raise UserError(f"--sim-set '{item}' must be KEY=VALUE, e.g. pose_scale=0.")
-        key, value = parse_override(item)
-        if len(key) != 1:
-            raise UserError(f"--sim-set '{item}' must name one sim.SimConfig field, e.g. pose_scale=0.")
-        sim_config[key[0]] = value
+    sim_config = _sim_overrides(args.sim_set)
     summary = collect.collect(tasks, args.episodes, args.out, workers=args.workers, seed=args.seed,
                               condition=args.condition, image_size=args.image_size, progress=not args.no_progress,
                               sim_config=sim_config or None, expert=args.expert)
@@ -265,8 +258,23 @@ def add_sim_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--modes", default="oracle,nominal,tactile", help="comma-separated controllers (default: %(default)s)")
     p.add_argument("--conditions", default=",".join(CONDITIONS), help="comma-separated conditions (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="episode i uses seed SEED + i (default: %(default)s)")
+    p.add_argument("--sim-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="simulator setting (a sim.SimConfig field), e.g. pose_scale=0")
     p.add_argument("--out", default=None, help="also write the table as JSON to this file")
     p.set_defaults(func=cmd_experts)
+
+
+def _sim_overrides(items: list[str]) -> dict:
+    """--sim-set KEY=VALUE items -> {field: value} of sim.SimConfig (checked by sim.config_from)."""
+    sim_config = {}
+    for item in items:
+        if "=" not in item:
+            raise UserError(f"--sim-set '{item}' must be KEY=VALUE, e.g. pose_scale=0.")
+        key, value = parse_override(item)
+        if len(key) != 1:
+            raise UserError(f"--sim-set '{item}' must name one sim.SimConfig field, e.g. pose_scale=0.")
+        sim_config[key[0]] = value
+    return sim_config
 
 
 def cmd_experts(args: argparse.Namespace) -> int:
@@ -281,14 +289,22 @@ def cmd_experts(args: argparse.Namespace) -> int:
     conditions = parse_names(args.conditions, CONDITIONS, "condition", all_word=None)
     if args.trials < 1:
         raise UserError(f"--trials must be at least 1, got {args.trials}.")
-    table = sim.run_experts(tasks, modes, conditions, args.trials, seed=args.seed, progress=True)
+    sim_config = _sim_overrides(args.sim_set)
+    table = sim.run_experts(tasks, modes, conditions, args.trials, seed=args.seed, progress=True,
+                            config=sim.config_from(sim_config))
     rows = [[task, mode, *(f"{x['successes']}/{x['trials']} ({100 * x['success_rate']:.0f}%)"
                            for x in (table[task][mode][c] for c in conditions))]
             for task in tasks for mode in modes]
     print(format_table(["task", "controller", *conditions], rows, left=2))
+    for task in tasks:
+        for mode in modes:
+            for c in conditions:
+                if table[task][mode][c]["failures"]:
+                    print(f"{task} {mode} ({c}) failures: "
+                          + ", ".join(f"{n} {w}" for w, n in table[task][mode][c]["failures"].items()))
     if args.out:
-        doc = {"trials": args.trials, "seed": args.seed, "targets": {"oracle": ">= 0.9", "tactile": ">= 0.8",
-                                                                     "nominal": "<= 0.5"}, "table": table}
+        doc = {"trials": args.trials, "seed": args.seed, "sim": sim_config,
+               "targets": {"oracle": ">= 0.95", "tactile": ">= 0.9", "nominal": "<= 0.5"}, "table": table}
         atomic_write_text(args.out, json.dumps(doc, indent=2) + "\n")
         print(f"wrote {args.out}")
     return 0

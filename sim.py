@@ -102,6 +102,9 @@ class SimConfig:
     # object and start poses
     pose_scale: float = 1.0  # scales every per-episode pose offset (objects +-2-4 cm, start +-1-2 cm at 1):
     #   0 puts each task's objects and start pose at their nominal places, so only the hidden variable changes
+    privileged_state: bool = False  # a diagnostic, never the task: append the hidden variable, scaled to
+    #   [-1, 1] (`Task.hidden_feature`), to obs["state"] (S = 8), to check whether a policy that is told it
+    #   learns the oracle (the learner-capacity check)
     # peg
     peg_offset_range: tuple[float, float] = (0.0015, 0.004)  # m, |hidden hole offset|: > clearance, < chamfer
     peg_clearance: float = 0.0005  # m per side; tight fit, so a visible-pose insertion jams
@@ -569,7 +572,10 @@ class Env:
         return pb.computeViewMatrix(eye.tolist(), target.tolist(), (-R[:, 0]).tolist(), physicsClientId=self.cid)
 
     def _observe(self) -> dict:
-        obs = {"state": self.joint_state(),
+        state = self.joint_state()  # [S]
+        if self.cfg.privileged_state:
+            state = np.append(state, np.float32(self.task.hidden_feature()))  # [S + 1]
+        obs = {"state": state,
                "tactile": self.pads.read(self.rng),
                "instruction": self.instruction}
         if self.render:
@@ -622,11 +628,12 @@ def run_episode(env: Env, policy: Callable[[dict], np.ndarray], seed: int) -> di
 
 
 def run_experts(tasks=TASKS, modes=MODES, conditions=("normal",), trials: int = 20, seed: int = 0,
-                progress: bool = True) -> dict:
+                progress: bool = True, config: SimConfig | None = None) -> dict:
     """Success table of the scripted controllers: {task: {mode: {condition: {"success_rate", ...}}}}.
 
     Episode i of every cell uses seed `seed + i`, so the controllers face the same scenes. The scripted
     controllers do not look at images, so none are rendered (the condition still changes the scene).
+    Each cell also counts why its failed episodes failed (`failures`, the task's FAILURES).
     """
     for name, given, valid in (("task", tasks, TASKS), ("mode", modes, MODES), ("condition", conditions, CONDITIONS)):
         bad = [g for g in given if g not in valid]
@@ -641,7 +648,7 @@ def run_experts(tasks=TASKS, modes=MODES, conditions=("normal",), trials: int = 
     table: dict = {}
     for task in tasks:
         for cond in conditions:
-            env = Env(task, condition=cond, render=False)
+            env = Env(task, condition=cond, render=False, config=config)
             for mode in modes:
                 expert = Expert(env, mode)
                 outcomes = []
@@ -650,9 +657,11 @@ def run_experts(tasks=TASKS, modes=MODES, conditions=("normal",), trials: int = 
                     outcomes.append(run_episode(env, expert.act, seed + i))
                     bar.update(1)
                 wins = [o["success"] for o in outcomes]
+                why = [o["failure"] for o in outcomes if not o["success"]]
                 table.setdefault(task, {}).setdefault(mode, {})[cond] = {
                     "success_rate": float(np.mean(wins)), "successes": int(sum(wins)), "trials": trials,
-                    "seeds": [seed, seed + trials - 1], "mean_steps": float(np.mean([o["steps"] for o in outcomes]))}
+                    "seeds": [seed, seed + trials - 1], "mean_steps": float(np.mean([o["steps"] for o in outcomes])),
+                    "failures": {w: why.count(w) for w in sorted(set(why), key=lambda w: (-why.count(w), w))}}
             env.close()
     bar.close()
     return table

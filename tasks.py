@@ -142,6 +142,11 @@ def _jitter(rng: np.random.Generator, cfg: SimConfig, half: float) -> float:
     return float(rng.uniform(-1.0, 1.0)) * half * cfg.pose_scale
 
 
+def _unit(x: float, lo: float, hi: float) -> float:
+    """x in [lo, hi] -> [-1, 1]."""
+    return float(2 * (x - lo) / (hi - lo) - 1) if hi > lo else 0.0
+
+
 def _loguniform(rng: np.random.Generator, lo: float, hi: float) -> float:
     """Log-uniform sample: the hidden variables span a ratio, so every octave is equally likely."""
     return float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
@@ -179,6 +184,11 @@ class Task:
         """After the substeps of a control step: apply the checks."""
 
     def success(self) -> bool:
+        raise NotImplementedError
+
+    def hidden_feature(self) -> float:
+        """The hidden variable scaled to [-1, 1] over its range (log scale where it is drawn log-uniformly);
+        only for `SimConfig.privileged_state`, the learner-capacity check."""
         raise NotImplementedError
 
     FAILURES: tuple[str, ...] = ()  # every reason `failure` can give, in the order tables list them
@@ -238,6 +248,9 @@ class PegTask(Task):
         p = _pos(self.cid, self.peg)
         inside = np.all(np.abs(p[:2] - self.true_xy) < self.PEG_HALF[0] + self.cfg.peg_clearance + 0.002)
         return bool(inside and p[2] - self.PEG_HALF[2] <= self.Z_TOP - self.cfg.peg_depth)
+
+    def hidden_feature(self):
+        return self.hidden["hole_offset_y"] / self.cfg.peg_offset_range[1]
 
     FAILURES = ("peg dropped", "peg jammed in the hole", "peg missed the hole")
 
@@ -306,6 +319,9 @@ class ChipTask(Task):
         inside = abs(p[0] - t[0]) < self.TRAY_INNER[0] and abs(p[1] - t[1]) < self.TRAY_INNER[1]
         touching = _contact_force(self.cid, self.env.robot, self.chip) > 0
         return bool(inside and p[2] < self.FLOOR + 0.02 and not touching)
+
+    def hidden_feature(self):
+        return _unit(math.log(self.hidden["mass"]), *np.log(self.cfg.chip_mass_range))
 
     FAILURES = ("chip broken", "chip not picked up", "chip dropped", "chip not released", "chip not placed in time")
 
@@ -381,6 +397,9 @@ class CapTask(Task):
 
     def success(self):
         return bool(self.released and self.cap_height() > self.cfg.cap_pitch * self.hidden["turns"] + 0.03)
+
+    def hidden_feature(self):
+        return _unit(self.hidden["turns"], *self.cfg.cap_turns_range)
 
     FAILURES = ("cap still threaded", "cap dropped", "cap not lifted in time")
 
@@ -475,6 +494,9 @@ class WipeTask(Task):
 
     def success(self):
         return bool(not self.failed and self.wiped.mean() >= self.cfg.wipe_fraction)
+
+    def hidden_feature(self):
+        return _unit(math.log(self.hidden["stiffness"]), *np.log(self.cfg.wipe_stiffness_range))
 
     FAILURES = ("board pressed too hard", "eraser dropped", "strip not wiped")
 

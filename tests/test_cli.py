@@ -90,6 +90,7 @@ def test_user_errors_exit_2_with_one_sentence(dataset, trained, tmp_path, capsys
         (["bench", "--variants", "foretac,gpt", "--out", str(tmp_path / "o")], "gpt"),
         (["bench", "--conditions", "normal,foggy", "--out", str(tmp_path / "o")], "foggy"),
         (["experts", "--modes", "oracle,psychic"], "psychic"),
+        (["experts", "--sim-set", "pose_sclae=0"], "pose_sclae"),
         (["collect", "--tasks", "peg", "--episodes", "1", "--expert", "psychic", "--out", str(tmp_path / "o")], "psychic"),
         (["eval", "--ckpt", ckpt, "--tasks", "peg", "--trials", "0", "--out", str(tmp_path / "o")], "--trials"),
         (["eval", "--ckpt", ckpt, "--tasks", "peg", "--replan", "0", "--out", str(tmp_path / "o")], "replan 0"),

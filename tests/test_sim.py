@@ -353,8 +353,10 @@ def test_run_experts_table_shape():
     cell = table["cap"]["oracle"]["normal"]
     assert cell["trials"] == 1 and cell["successes"] == 1 and cell["success_rate"] == 1.0
     assert cell["seeds"] == [0, 0] and cell["mean_steps"] < env.max_steps
+    assert cell["failures"] == {}
     assert table["cap"]["nominal"]["normal"] == {"success_rate": 0.0, "successes": 0, "trials": 1, "seeds": [0, 0],
-                                                 "mean_steps": float(env.max_steps)}
+                                                 "mean_steps": float(env.max_steps),
+                                                 "failures": {"cap still threaded": 1}}
     with pytest.raises(ValueError, match="valid tasks"):
         sim.run_experts(tasks=("nope",), trials=1, progress=False)
 
@@ -484,3 +486,24 @@ def test_hidden_variables_are_invisible_to_the_cameras():
             assert ha != env.task.hidden and np.array_equal(a, b), task
         finally:
             env.close()
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_privileged_state_appends_the_scaled_hidden_variable(task):
+    """The learner-capacity check's input: S = 8, the last entry in [-1, 1], monotone in the hidden variable."""
+    env = sim.Env(task, render=False, config=sim.SimConfig(privileged_state=True, pose_scale=0.0))
+    try:
+        got = []
+        for seed in range(6):
+            obs, _ = env.reset(seed=seed)
+            assert obs["state"].shape == (8,) and obs["state"].dtype == np.float32
+            value = next(iter(env.task.hidden.values()))
+            got.append((value, float(obs["state"][7])))
+        assert all(-1 <= f <= 1 for _, f in got)
+        got.sort()
+        assert all(a[1] <= b[1] for a, b in zip(got, got[1:]))  # same order as the hidden variable
+    finally:
+        env.close()
+    plain = sim.Env(task, render=False)
+    assert plain.reset(seed=0)[0]["state"].shape == (7,)
+    plain.close()
