@@ -252,8 +252,12 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
                 r = json.loads(line)
             except json.JSONDecodeError:
                 continue  # a line cut by a crash: that episode runs again
-            if all(r.get(k) == v for k, v in run_id.items()):
-                done[(r["task"], r["seed"])] = r
+            differs = [k for k, v in run_id.items() if r.get(k) != v]
+            if differs:
+                k = differs[0]
+                raise UserError(f"'{log}' holds episodes run with {k}={r.get(k)!r} (this run: {run_id[k]!r}); "
+                                f"pass another --out, or the same settings to resume.")
+            done[(r["task"], r["seed"])] = r
     out.mkdir(parents=True, exist_ok=True)
     offsets = cfg.model.forecast_offsets
     rows = []

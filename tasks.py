@@ -40,14 +40,18 @@ Design choices
   eraser: 40 x 20 x 35 mm handle + 50 x 90 x 20 mm felt, 60 g, felt-board friction 0.24 (0.8 x 0.3);
   board 320 x 200 mm, 0.5 kg. The ranges and nominal values of the hidden variables are `SimConfig` fields.
 - **Scripted controllers** (`Expert`, one per mode of `MODES`): Cartesian smoothstep moves of the grasp
-  point, turned into joint targets by `kinematics.ur_ik`. `oracle` reads the hidden variable and adds
-  0.5-0.8 s free-space detours of 1-2.5 cm that it returns from (executed, but recorded as the
-  unperturbed path, as in DART, so demonstrations show recoveries and never the detour itself);
-  `nominal` assumes the nominal value (hole where drawn, 80 g chip, 3/4 turn, 1000 N/m board);
+  point, turned into joint targets by `kinematics.ur_ik`. Every controller adds 0.5-0.8 s free-space
+  detours of 1-2.5 cm that it returns from (`detours`; executed, but recorded as the unperturbed path,
+  as in DART, so demonstrations show recoveries and never the detour itself). `oracle` reads the
+  hidden variable; `nominal` assumes the nominal value (hole where drawn, 80 g chip, 3/4 turn, 1000 N/m board);
   `tactile` gets it from the pads: slides the peg toward the weaker pad while the chamfer pushes, raises
   the grip 1.5x each time a 12 mm lift test shows slip, turns the cap a quarter at a time and tests
   whether a pull slides the pads, and measures the board's force-vs-depth slope on contact, then holds
-  the press force with integral control on the imbalance.
+  the press force with integral control on the imbalance. Whatever `tactile` decides rests on the
+  observations (object poses, joints, pads), never on the hidden variable; it does keep memory of earlier
+  readings (the imbalance before a descent, the slope it measured, the force it reached, the turns so far).
+- **Failures.** `Task.failure()` says why an unsuccessful episode failed, one of the task's `FAILURES`;
+  `sim.Env` reports it in `info["failure"]` at the last step.
 
 Imports numpy, pybullet and `kinematics`; `sim.py` builds on this module, never the other way round.
 """
@@ -518,10 +522,10 @@ TASK_CLASSES = {"peg": PegTask, "chip": ChipTask, "cap": CapTask, "wipe": WipeTa
 class Expert:
     """Scripted controller for every task and mode of `MODES`: `act(obs) -> action [A]`, `reset()` between episodes.
 
-    mode `oracle` reads the hidden variable (privileged) and adds small free-space perturbations that it
-    recovers from, so demonstrations contain corrections; `nominal` sees the object poses (what vision could
+    mode `oracle` reads the hidden variable (privileged); `nominal` sees the object poses (what vision could
     estimate) and assumes the hidden variable's nominal value; `tactile` has the same knowledge as `nominal`
-    and infers what it needs from the pads online. Moves are Cartesian (smoothstep profile) and converted
+    and infers what it needs from the pads online. With `detours` (the default) every mode adds small
+    free-space perturbations that it recovers from, so demonstrations contain corrections. Moves are Cartesian (smoothstep profile) and converted
     to joint targets with damped-least-squares IK seeded by the previous command, so they are smooth in
     joint space too.
     """
@@ -541,7 +545,7 @@ class Expert:
 
     def act(self, obs: dict) -> np.ndarray:
         """Next action float [A] for observation `obs`, to execute. `self.label` is then the action a
-        demonstration should record for this step: the same, except during an oracle detour (see `_action`)."""
+        demonstration should record for this step: the same, except during a detour (see `_action`)."""
         if self._episode != self.env.episode:
             self._start(obs)
         self.obs = obs
@@ -557,7 +561,7 @@ class Expert:
         self.rng = np.random.default_rng([env.seed, 1])  # own stream: the env's draws stay the same
         self.q = np.asarray(obs["state"][:6], dtype=float)
         self.tcp, self.yaw, self.grip = t.start_tcp.copy(), t.start_yaw, t.start_grip
-        self.offset = np.zeros(3)  # transient perturbation of the commanded TCP (oracle only)
+        self.offset = np.zeros(3)  # transient perturbation of the commanded TCP (a detour)
         self.dt = 1.0 / env.fps
         self.obs = obs
         self._script = getattr(self, f"_script_{env.task_name}")()

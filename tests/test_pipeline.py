@@ -315,6 +315,12 @@ def test_policy_and_evaluate_resume(dataset, tmp_path):
     # a rerun resumes: nothing is rolled out again
     res2 = evaluate.evaluate(ck, ["peg", "chip"], 2, out, make_env=lambda task: 1 / 0, progress=False, replan=5)
     assert res2 == res and len((out / "episodes.jsonl").read_text().splitlines()) == 4
+    # other settings into the same folder would mix two runs in one table: refused, naming the setting
+    for kw, key in (({"replan": 4}, "replan=5"), ({"replan": 5, "ensemble": 0.01}, "ensemble=0.0"),
+                    ({"replan": 5, "noise": "fixed"}, "noise='fresh'")):
+        with pytest.raises(UserError, match=key):
+            evaluate.evaluate(ck, ["peg", "chip"], 2, out, make_env=lambda task: 1 / 0, progress=False, **kw)
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 4
     table = evaluate.results_table([res]).splitlines()
     assert table[0].split() == ["variant", "condition", "peg", "chip", "average"]
     assert table[2].split() == ["foretac", "normal", "0/2", "0/2", "0.0%"]  # the line env never succeeds
