@@ -215,6 +215,14 @@ def append_jsonl(path: str | os.PathLike, record: dict) -> None:
         os.fsync(f.fileno())
 
 
+def tally(items: Sequence[str]) -> dict[str, int]:
+    """{item: count}, most frequent first (ties by name): how tables count failure reasons."""
+    counts: dict[str, int] = {}
+    for x in items:
+        counts[x] = counts.get(x, 0) + 1
+    return dict(sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
+
+
 def parse_names(spec: str, valid: Sequence[str], what: str, all_word: str | None = "all") -> list[str]:
     """Comma-separated names from `valid` (or `all_word` for all of them); a UserError names the bad one."""
     if all_word is not None and spec.strip() == all_word:

@@ -26,7 +26,7 @@ from tqdm import tqdm
 import data
 import foretac
 import sim
-from common import TASKS, UserError, append_jsonl, atomic_path, atomic_write_text, format_table
+from common import TASKS, UserError, append_jsonl, atomic_path, atomic_write_text, format_table, tally
 from config import Config, EvalConfig
 from foretac import ForeTacVLA
 from train import make_dataset, to_device
@@ -313,7 +313,7 @@ def summarize(rows: list[dict], tasks: Sequence[str], variant: str, condition: s
     failures = {}  # task -> {reason: episodes}, from info["failure"] (older logs without it count as "unknown")
     for task in tasks:
         reasons = [r.get("info", {}).get("failure") or "unknown" for r in rows if r["task"] == task and not r["success"]]
-        failures[task] = {why: reasons.count(why) for why in sorted(set(reasons), key=lambda w: (-reasons.count(w), w))}
+        failures[task] = tally(reasons)
     res["failures"] = failures
     fm = [(r["forecast_mae"], r["forecast_n"]) for r in rows if r.get("forecast_mae")]
     if fm:

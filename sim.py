@@ -61,7 +61,7 @@ from typing import Callable
 
 import numpy as np
 
-from common import CONDITIONS, INSTRUCTIONS, TASKS, from_dict, load_yaml
+from common import CONDITIONS, INSTRUCTIONS, TASKS, from_dict, load_yaml, tally
 from kinematics import (FINGER_LENGTH, FINGER_THICK, JOINT_LIMITS, PALM_LENGTH, TCP_OFFSET, UR_A, UR_ALPHA, UR_D,
                         down_rotation, ur_ik)
 from tasks import MODES, TASK_CLASSES, Expert, Task, _body, pb  # pb: pybullet, imported quietly by tasks.py
@@ -661,7 +661,7 @@ def run_experts(tasks=TASKS, modes=MODES, conditions=("normal",), trials: int = 
                 table.setdefault(task, {}).setdefault(mode, {})[cond] = {
                     "success_rate": float(np.mean(wins)), "successes": int(sum(wins)), "trials": trials,
                     "seeds": [seed, seed + trials - 1], "mean_steps": float(np.mean([o["steps"] for o in outcomes])),
-                    "failures": {w: why.count(w) for w in sorted(set(why), key=lambda w: (-why.count(w), w))}}
+                    "failures": tally(why)}
             env.close()
     bar.close()
     return table

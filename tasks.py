@@ -201,10 +201,10 @@ class Task:
         """Why the episode has not succeeded (one of `FAILURES`), judged from the scene as it is now."""
         raise NotImplementedError
 
-    def _held(self, body: int) -> bool:
-        """True while `body` touches both fingers (it is in the grasp)."""
+    def _held(self, body: int, link: int | None = None) -> bool:
+        """True while `body` (or its `link`) touches both fingers (it is in the grasp)."""
         env = self.env
-        return all(_contact_force(self.cid, env.robot, body, f) > 0 for f in env.finger_links)
+        return all(_contact_force(self.cid, env.robot, body, f, link) > 0 for f in env.finger_links)
 
     def keep_out(self) -> list[tuple[float, float, float]]:
         """(x, y, radius) discs clutter must avoid."""
@@ -410,11 +410,7 @@ class CapTask(Task):
     def failure(self):
         if not self.released:
             return "cap still threaded"
-        return "cap not lifted in time" if self._held_cap() else "cap dropped"
-
-    def _held_cap(self) -> bool:
-        env = self.env
-        return all(_contact_force(self.cid, env.robot, self.bottle, f, 1) > 0 for f in env.finger_links)
+        return "cap not lifted in time" if self._held(self.bottle, link=1) else "cap dropped"  # link 1: the cap
 
     def keep_out(self):
         xy = self.visible["bottle_xy"]

@@ -447,7 +447,9 @@ def test_fixed_noise_repeats_the_draw_and_fresh_noise_does_not(dataset, tmp_path
         policy.noise = noise
         policy.reset(seed=5)
         obs = _obs() | {"images": np.zeros((2, 3, 32, 32), np.uint8), "instruction": "do the peg task"}
-        chunks[noise] = [policy.act(obs) for _ in range(2)] and [c for _, c in policy.chunks]
+        policy.act(obs)
+        policy.act(obs)  # replan 1: a second query on the same observation
+        chunks[noise] = [c for _, c in policy.chunks]  # both chunks, [H, A] each
     a, b = chunks["fixed"]
     assert np.array_equal(a, b)  # same observation, same noise: the same chunk
     a, b = chunks["fresh"]
