@@ -17,13 +17,11 @@ This is the only file that parses command-line arguments.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import sys
-import tempfile
 from pathlib import Path
 
-from common import CONDITIONS, TASKS, VARIANTS, UserError, format_table, parse_names, parse_override
+from common import CONDITIONS, TASKS, VARIANTS, UserError, check_writable, format_table, parse_names, parse_override
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -39,28 +37,6 @@ def _check_range(flag: str, value: int, lo: int, hi: int, why: str = "") -> None
     """An option outside lo..hi is a UserError naming it, raised before any work starts."""
     if not lo <= value <= hi:
         raise UserError(f"{flag} must lie in {lo}..{hi}, got {value}" + (f": {why}." if why else "."))
-
-
-def _check_writable(path: str, flag: str, folder: bool) -> None:
-    """Refuse a `flag` path (a folder, or a file when not `folder`) that cannot be written, before the
-    work whose results it would hold; the folders made to find out are removed again."""
-    p = Path(path)
-    if folder and p.exists() and not p.is_dir():
-        raise UserError(f"{flag} '{p}' is a file; pass a folder.")
-    if not folder and p.is_dir():
-        raise UserError(f"{flag} '{p}' is a folder; pass a file name.")
-    where = p if folder else p.parent
-    made = [q for q in (where, *where.parents) if not q.exists()]  # innermost first
-    try:
-        where.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=where):
-            pass
-    except OSError as e:
-        raise UserError(f"cannot write {flag} '{p}' ({e.strerror or e}); choose a path you can write to.") from None
-    finally:
-        for q in made:
-            with contextlib.suppress(OSError):
-                q.rmdir()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -218,7 +194,6 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    import pathlib
 
     import evaluate
     from config import MAX_TRIALS, SEED_LIMIT
@@ -228,11 +203,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.seed is not None:
         _check_range("--seed", args.seed, 0, SEED_LIMIT - 1)
     if args.record:
-        _check_writable(args.record, "--record", folder=True)
+        check_writable(args.record, "--record", folder=True)
     if args.env == "sim" and args.condition not in CONDITIONS:
         raise UserError(f"unknown condition '{args.condition}'; choose from {', '.join(CONDITIONS)}.")
 
-    out = args.out or str(pathlib.Path(args.ckpt).parent / f"eval_{args.condition}")
+    out = args.out or str(Path(args.ckpt).parent / f"eval_{args.condition}")
     make_env = None
     if args.env == "real":
         import dataclasses
@@ -281,7 +256,7 @@ def cmd_speed(args: argparse.Namespace) -> int:
     from common import atomic_write_text
 
     if args.out:
-        _check_writable(args.out, "--out", folder=False)
+        check_writable(args.out, "--out", folder=False)
     res = pipeline.speed(args.config, device=args.device)
     text = json.dumps(res, indent=2)
     print(text)
@@ -334,7 +309,7 @@ def cmd_experts(args: argparse.Namespace) -> int:
         raise UserError(f"--trials must be at least 1, got {args.trials}.")
     _check_range("--seed", args.seed, 0, SEED_LIMIT - 1)
     if args.out:
-        _check_writable(args.out, "--out", folder=False)
+        check_writable(args.out, "--out", folder=False)
     sim_config = _sim_overrides(args.sim_set)
     table = sim.run_experts(tasks, modes, conditions, args.trials, seed=args.seed, progress=True,
                             config=sim.config_from(sim_config))

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Iterator, Literal, Sequence
 
 TASKS = ("peg", "chip", "cap", "wipe")  # fixed order: collect's seed blocks and eval's seeds are indexed by it
+JOINTS = 6  # action layout of sim.py and robot.py: 6 joint targets, then the gripper command
 CONDITIONS = ("normal", "low_light", "clutter")  # paper Sec. IV-D: normal, low illumination, visual clutter
 Variant = Literal["foretac", "vla", "film", "gate", "concat", "cross", "cross_forecast"]  # config.ModelConfig.variant
 VARIANTS: tuple[str, ...] = typing.get_args(Variant)
@@ -186,6 +187,13 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
             tmp.unlink()
 
 
+def _probe_writable(folder: Path) -> None:
+    """Make `folder` (and its parents) and write a temporary file in it; OSError if either fails."""
+    folder.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryFile(dir=folder):
+        pass
+
+
 def output_dir(path: str | os.PathLike, what: str = "output") -> Path:
     """Create folder `path` (and its parents) and check that files can be written in it.
 
@@ -194,13 +202,31 @@ def output_dir(path: str | os.PathLike, what: str = "output") -> Path:
     """
     path = Path(path)
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=path):
-            pass
+        _probe_writable(path)
     except OSError as e:
         raise UserError(f"cannot write the {what} folder '{path}' ({e.strerror or e}); "
                         f"choose a folder you can write to with --out.") from None
     return path
+
+
+def check_writable(path: str | os.PathLike, flag: str, folder: bool) -> None:
+    """Refuse a `flag` path (a folder, or a file when not `folder`) that cannot be written, before the
+    work whose results it would hold; unlike `output_dir`, the folders made to find out are removed again."""
+    p = Path(path)
+    if folder and p.exists() and not p.is_dir():
+        raise UserError(f"{flag} '{p}' is a file; pass a folder.")
+    if not folder and p.is_dir():
+        raise UserError(f"{flag} '{p}' is a folder; pass a file name.")
+    where = p if folder else p.parent
+    made = [q for q in (where, *where.parents) if not q.exists()]  # innermost first
+    try:
+        _probe_writable(where)
+    except OSError as e:
+        raise UserError(f"cannot write {flag} '{p}' ({e.strerror or e}); choose a path you can write to.") from None
+    finally:
+        for q in made:
+            with contextlib.suppress(OSError):
+                q.rmdir()
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Sequence
 
-from common import UserError, Variant, from_dict, load_yaml, parse_override, to_dict
+from common import JOINTS, UserError, Variant, from_dict, load_yaml, parse_override, to_dict
 
 
 MAX_STEPS = 600  # control steps: 10 s at 60 Hz, the longest default sim episode (sim.SimConfig.max_steps)
@@ -114,6 +114,9 @@ class ModelConfig:
     flow_steps: int = 10  # Euler steps at inference
     delta_actions: bool = True  # predict joint targets relative to the current joints (openpi's delta
     #   actions; the gripper stays absolute). The paper does not say.
+    delta_gripper: bool = False  # with delta_actions, the gripper command too, relative to the measured
+    #   closure (the same unit): a held grip is then its squeeze, 1 N per pad per 0.024, which the
+    #   normalization spreads over ~2-3x more of [-1, 1] than the absolute command's 0..1
     action_norm: Literal["dim", "step"] = "dim"  # quantile statistics of the delta chunks per action dim
     #   over all H steps ("dim", π0.5), or per chunk step and dim ("step"): a delta one step ahead is ~20x
     #   smaller than one 20 steps ahead, so with "dim" the executed first steps use a small part of [-1, 1]
@@ -160,10 +163,17 @@ class ModelConfig:
         if not 0.0 < self.lora_alpha <= 1024.0:  # also refuses nan
             bad.append(f"lora_alpha {self.lora_alpha} must lie in (0, 1024]: the adapters' output is scaled by "
                        f"lora_alpha / lora_rank (common values are 8 to 64)")
+        if self.delta_gripper and not self.delta_actions:
+            bad.append("delta_gripper needs delta_actions (set model.delta_actions=true)")
         if self.action_norm == "step" and not self.delta_actions:
             bad.append("action_norm 'step' needs delta_actions: absolute targets look alike at every chunk step")
         if bad:
             raise ValueError("; ".join(bad))
+
+    @property
+    def delta_dims(self) -> int:
+        """How many leading action dims a chunk holds relative to the state: 0, the joints, or joints + gripper."""
+        return (JOINTS + int(self.delta_gripper)) if self.delta_actions else 0
 
     # Which pieces a variant has; one place, read by the model and the tests.
     @property

@@ -34,13 +34,12 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from common import UserError, atomic_path, atomic_write_text
+from common import JOINTS, UserError, atomic_path, atomic_write_text
 
 FORMAT_VERSION = 4  # of the episode files and meta.json; files of any other version are refused
 FPS = 60  # control rate of the sim and of the paper's demonstrations
 META_NAME = "meta.json"
 CACHE_NAME = ".cache"  # folder beside the episodes holding the decompressed training cache
-JOINTS = 6  # action layout of sim.py and robot.py: 6 joint targets, then the gripper
 ARRAY_KEYS = ("images", "state", "actions", "tactile")
 SCALAR_KEYS = ("task", "instruction", "seed", "success", "env", "expert", "interrupted", "format_version")
 HUMAN = "human"  # the `expert` of demonstrations a person recorded on the real cell

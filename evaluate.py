@@ -109,8 +109,8 @@ class Policy:
             if future is not None:
                 self.forecasts.append((self.t, future[0].cpu().numpy()))
             chunk = self.normalizer.unnormalize_actions(a[0].cpu().numpy())  # [H, A] raw
-            if self.model.cfg.delta_actions:  # joint targets were predicted relative to the current joints
-                chunk = data.from_delta(chunk, np.asarray(obs["state"], np.float32), data.JOINTS)
+            if self.model.cfg.delta_dims:  # joint (and gripper) targets were predicted relative to the state
+                chunk = data.from_delta(chunk, np.asarray(obs["state"], np.float32), self.model.cfg.delta_dims)
             self.chunks.append((self.t, chunk))
         while self.t - self.chunks[0][0] >= len(self.chunks[0][1]):  # chunks that end before t
             self.chunks.popleft()
@@ -150,18 +150,27 @@ def forecast_errors(forecasts: list[tuple[int, np.ndarray]], tactile: np.ndarray
     return np.asarray(rows).reshape(-1, len(offsets))
 
 
+def _heldout_dataset(model: ForeTacVLA, normalizer: data.Normalizer, files: Sequence[str | Path]):
+    """The held-out episodes that still exist, as the model reads them; None without any."""
+    files = [Path(f) for f in files if Path(f).is_file()]
+    return make_dataset(files, model.cfg, normalizer) if files else None
+
+
 @torch.no_grad()
 def heldout_forecast_mae(model: ForeTacVLA, normalizer: data.Normalizer, files: Sequence[str | Path],
-                         device: torch.device, batch_size: int = 64, max_windows: int = 4096, seed: int = 0) -> dict | None:
+                         device: torch.device, batch_size: int = 64, max_windows: int = 4096, seed: int = 0,
+                         dataset: data.EpisodeDataset | None = None) -> dict | None:
     """Forecast MAE on held-out episodes (paper Sec. IV-C): |T̂_{t+o} − T_{t+o}| in normalized tactile
     units, averaged over taxels of both pads, per horizon and overall, over windows whose targets all
     lie inside the episode (no clamped targets). At most `max_windows` windows, drawn with `seed`.
+    `dataset`: those episodes already opened (`files` is then ignored; the caller closes it).
     -> {"mean", "per_horizon", "windows", "episodes"} or None when there are no such windows."""
     c = model.cfg
-    files = [Path(f) for f in files if Path(f).is_file()]
-    if not c.uses_forecast or not files:
+    if not c.uses_forecast:
         return None
-    ds = make_dataset(files, c, normalizer)
+    ds = dataset if dataset is not None else _heldout_dataset(model, normalizer, files)
+    if ds is None:
+        return None
     try:
         ep, t = ds.locate(np.arange(len(ds)))
         rows = np.flatnonzero(t + max(c.forecast_offsets) < ds.lengths[ep])
@@ -175,25 +184,26 @@ def heldout_forecast_mae(model: ForeTacVLA, normalizer: data.Normalizer, files: 
             err = (model.forecast(batch) - batch["tactile_future"].float()).abs()  # [B, O, F, 7, 4]
             total += err.mean(dim=(2, 3, 4)).sum(0).double().cpu().numpy()
     finally:
-        ds.close()
+        if dataset is None:
+            ds.close()
     per_h = total / len(rows)
-    return {"mean": float(per_h.mean()), "per_horizon": per_h.tolist(), "windows": int(len(rows)), "episodes": len(files)}
+    return {"mean": float(per_h.mean()), "per_horizon": per_h.tolist(), "windows": int(len(rows)),
+            "episodes": len(ds.lengths)}
 
 
 def heldout_action_errors(model: ForeTacVLA, normalizer: data.Normalizer, files: Sequence[str | Path],
                           device: torch.device, steps: int, batch_size: int = 64, max_windows: int = 1024,
-                          seed: int = 0) -> dict | None:
+                          seed: int = 0, dataset: data.EpisodeDataset | None = None) -> dict | None:
     """Where the policy loses precision: per task, the RMS error of each action dim over the first
     `steps` actions of a sampled chunk (what a rollout executes) against the demonstration's, on
     held-out episodes, in raw units (joints rad, gripper command). A teacher's choice the policy
     cannot tell apart (a DART detour, a multimodal move) counts as error too, so this bounds the
     policy's imprecision from above; the median is the typical error, the RMS weighs the rare large
-    ones (a grasp closed a few steps early). -> {task: {"rmse": [A], "median_abs": [A], "actions": n}}
-    or None without files."""
-    files = [Path(f) for f in files if Path(f).is_file()]
-    if not files:
+    ones (a grasp closed a few steps early). `dataset` as in `heldout_forecast_mae`.
+    -> {task: {"rmse": [A], "median_abs": [A], "actions": n}} or None without files."""
+    ds = dataset if dataset is not None else _heldout_dataset(model, normalizer, files)
+    if ds is None:
         return None
-    ds = make_dataset(files, model.cfg, normalizer)
     gen = torch.Generator(device=device).manual_seed(seed)
     try:
         rows = np.arange(len(ds))
@@ -209,7 +219,8 @@ def heldout_action_errors(model: ForeTacVLA, normalizer: data.Normalizer, files:
             for b, task in enumerate(batch["task"]):
                 errs.setdefault(task, []).append(err[b][mask[b]].astype(np.float64))  # [n, A]
     finally:
-        ds.close()
+        if dataset is None:
+            ds.close()
     out = {}
     for t in sorted(errs):
         e = np.concatenate(errs[t])  # [N, A]
@@ -332,13 +343,17 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
                 env.close()
     bar.close()
     results = summarize(rows, tasks, cfg.model.variant, condition, str(ckpt))
-    heldout = heldout_forecast_mae(policy.model, policy.normalizer, ck["extra"].get("val_files", []), dev)
-    if heldout is not None:
-        results["forecast_mae_heldout"] = heldout
-    errors = heldout_action_errors(policy.model, policy.normalizer, ck["extra"].get("val_files", []), dev,
-                                   policy.replan)
-    if errors is not None:
-        results["action_error_heldout"] = errors
+    ds = _heldout_dataset(policy.model, policy.normalizer, ck["extra"].get("val_files", []))
+    if ds is not None:  # opened once for both measurements
+        try:
+            heldout = heldout_forecast_mae(policy.model, policy.normalizer, [], dev, dataset=ds)
+            errors = heldout_action_errors(policy.model, policy.normalizer, [], dev, policy.replan, dataset=ds)
+        finally:
+            ds.close()
+        if heldout is not None:
+            results["forecast_mae_heldout"] = heldout
+        if errors is not None:
+            results["action_error_heldout"] = errors
     atomic_write_text(out / "results.json", json.dumps(results, indent=2))
     return results
 

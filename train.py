@@ -37,9 +37,9 @@ from foretac import ForeTacVLA
 def make_dataset(files: Sequence[str | os.PathLike], model_cfg: ModelConfig, normalizer: data.Normalizer | None = None,
                  cache_dir: str | os.PathLike | None = None) -> data.EpisodeDataset:
     """The dataset of `files` as `model_cfg` reads it: its horizon, tactile history and forecast offsets;
-    with `delta_actions` the first `data.JOINTS` action dims of every chunk relative to the state.
+    with `delta_actions` the first `model_cfg.delta_dims` action dims of every chunk relative to the state.
     Without `normalizer`, the statistics of `files` themselves (of such chunks with delta actions)."""
-    delta_dims = data.JOINTS if model_cfg.delta_actions else 0
+    delta_dims = model_cfg.delta_dims
     if normalizer is None:
         normalizer = (data.delta_chunk_stats(files, model_cfg.horizon, delta_dims, model_cfg.action_norm == "step")
                       if delta_dims else data.Normalizer.from_episodes(files))

@@ -136,29 +136,30 @@ def test_nonfinite_gradients_stop_before_the_weights_change(dataset, tmp_path, m
     assert_good_checkpoint_at(tmp_path / "g" / "last.pt", 2)
 
 
-@pytest.mark.parametrize("action_norm", ["dim", "step"])
-def test_delta_actions_round_trip_through_dataset_and_policy(dataset, tmp_path, monkeypatch, action_norm):
+@pytest.mark.parametrize("action_norm, delta_gripper", [("dim", False), ("step", False), ("dim", True)])
+def test_delta_actions_round_trip_through_dataset_and_policy(dataset, tmp_path, monkeypatch, action_norm,
+                                                            delta_gripper):
     files = data.metadata_files(data.read_metadata(dataset))
-    cfg = smoke_cfg("model.delta_actions=true", f"model.action_norm={action_norm}")
-    H = cfg.model.horizon
+    sets = ("model.delta_actions=true", f"model.action_norm={action_norm}", f"model.delta_gripper={delta_gripper}")
+    cfg = smoke_cfg(*sets)
+    H, D = cfg.model.horizon, data.JOINTS + int(delta_gripper)
     ds = train.make_dataset(files, cfg.model, cache_dir=tmp_path / "c")
-    assert ds.delta_dims == data.JOINTS
+    assert ds.delta_dims == D == cfg.model.delta_dims
     rows = np.array([0, 5, 29, 31, 60])
     b = ds.get_batch(rows)
-    raw = ds.normalizer.unnormalize_actions(b["actions"].numpy())  # [B, H, A], joints relative to the state at t
+    raw = ds.normalizer.unnormalize_actions(b["actions"].numpy())  # [B, H, A], the first D relative to the state at t
     ep, t = ds.locate(rows)
     for i, (e, tt) in enumerate(zip(ep, t)):
         epd = data.load_episode(files[e])
         T = len(epd["state"])
         want = epd["actions"][np.minimum(np.arange(tt, tt + H), T - 1)].copy()
-        want[:, :6] -= epd["state"][tt, :6]
+        want[:, :D] -= epd["state"][tt, :D]
         assert np.allclose(raw[i], want, atol=1e-4)
     item = ds[int(rows[2])]
     assert torch.allclose(item["actions"], b["actions"][2])
     ds.close()
-    # the policy adds the current joints back
-    train.train(dataset, tmp_path / "d", smoke_cfg("train.steps=2", "model.delta_actions=true",
-                                                   f"model.action_norm={action_norm}"), progress=False)
+    # the policy adds the current joints (and closure) back
+    train.train(dataset, tmp_path / "d", smoke_cfg("train.steps=2", *sets), progress=False)
     policy = evaluate.Policy.from_checkpoint(tmp_path / "d" / "last.pt", torch.device("cpu"), replan=2)
     assert policy.normalizer.per_step == (action_norm == "step")
     zero = torch.from_numpy(policy.normalizer.normalize_actions(np.zeros((1, H, 7), np.float32)))
@@ -166,7 +167,14 @@ def test_delta_actions_round_trip_through_dataset_and_policy(dataset, tmp_path, 
     q = np.arange(7, dtype=np.float32) / 10
     obs = {"images": np.zeros((2, 3, 32, 32), np.uint8), "state": q, "tactile": np.zeros((2, 7, 4), np.float32),
            "instruction": "x"}
-    assert np.allclose(policy.act(obs)[:6], q[:6], atol=1e-4)
+    a = policy.act(obs)
+    assert np.allclose(a[:D], q[:D], atol=1e-4)
+    assert delta_gripper or np.isclose(a[6], 0.0, atol=1e-4)  # an absolute gripper command stays absolute
+
+
+def test_delta_gripper_needs_delta_actions():
+    with pytest.raises(UserError, match="delta_gripper needs delta_actions"):
+        smoke_cfg("model.delta_actions=false", "model.delta_gripper=true")
 
 
 def test_make_dataset_statistics_follow_the_model(dataset, tmp_path):
@@ -404,7 +412,8 @@ class ChunkModel(torch.nn.Module):
 
     def __init__(self, horizon: int = 6, history: int = 2):
         super().__init__()
-        self.cfg = type("Cfg", (), {"horizon": horizon, "tactile_history": history, "delta_actions": False})()
+        self.cfg = type("Cfg", (), {"horizon": horizon, "tactile_history": history, "delta_actions": False,
+                                    "delta_dims": 0})()
         self.queries = 0
 
     def sample_with_forecast(self, batch, generator=None):
