@@ -38,7 +38,9 @@ Design choices and deviations from the paper (each repeated where it is implemen
 - LoRA adapters subclass `nn.Linear`, so base weights keep their names and a checkpoint without
   adapters loads into a model with them.
 - With `delta_actions` (default) the six joint targets of a chunk are predicted relative to the current
-  joints (openpi's delta actions; the paper does not say); `data.to_delta` and `data.from_delta` convert (`evaluate.Policy` adds the joints back).
+  joints (openpi's delta actions; the paper does not say), with `delta_gripper` the gripper command
+  too, relative to the measured closure (`ModelConfig.delta_dims`); `data.to_delta` and
+  `data.from_delta` convert (`evaluate.Policy` adds the state back).
 
 Tensor axis glossary; the shape comments of every file of the project use these letters:
     B       batch                          T   time steps of an episode
