@@ -194,7 +194,6 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-
     import evaluate
     from config import MAX_TRIALS, SEED_LIMIT
 
