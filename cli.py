@@ -1,12 +1,14 @@
 """Command line of foretac: `python cli.py <command> --help` for each command.
 
 Commands
-  demo               collect -> train -> eval on a small built-in setting (the main job)
+  demo               the main job: evaluate the shipped checkpoint and record GIFs
+                     (--from-scratch: collect -> train -> eval on a small built-in setting)
   collect            record demonstrations (a scripted expert in sim, or a person on the real cell)
   train              train a variant on collected demonstrations
   eval               closed-loop success rates in sim (or on the real cell)
   experts            success table of the scripted controllers (oracle / nominal / tactile)
-  bench              train + evaluate several variants on one dataset (the paper's Tables I / II)
+  bench              the paper's experiments: every variant, Tables I / II, Fig. 4 and 6 (--preset quick|paper)
+  export             a checkpoint to ship (rollout weights, config, statistics; no optimizer state)
   speed              throughput / latency / memory benchmark
   robot-check        connect to every part of the real cell, read one frame, move nothing
   calibrate-tactile  record the no-contact baseline of the real tactile pads
@@ -107,30 +109,46 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_eval)
 
-    p = sub.add_parser("demo", help="collect -> train -> eval on a small built-in setting (the main job)",
-                       description="The whole pipeline on a small setting; prints the success table and where files went.")
+    p = sub.add_parser("demo", help="the main job: evaluate the shipped checkpoint, or collect -> train -> eval",
+                       description="Evaluates checkpoints/foretac.pt on every task and records GIFs; with --from-scratch "
+                                   "(or without a shipped checkpoint) the whole pipeline on a small setting. Prints the "
+                                   "success table and where files went.")
     p.add_argument("--out", default="runs/demo", help="folder for data, checkpoints and results")
+    p.add_argument("--from-scratch", action="store_true",
+                   help="collect, train and evaluate (about 10 minutes) instead of evaluating the shipped checkpoint")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.set_defaults(func=cmd_demo)
 
-    p = sub.add_parser("bench", help="train and evaluate several variants on one dataset (Tables I / II)",
-                       description="For each variant: train (resuming or reusing a finished run), evaluate, then one "
-                                   "table, bench.json and bench.png. Rerun the same command to resume.")
-    p.add_argument("--data", default="data/demos", help="folder written by `collect`")
-    p.add_argument("--variants", default="foretac,vla", help="comma-separated, from " + ", ".join(VARIANTS))
-    p.add_argument("--out", default="runs/bench")
-    p.add_argument("--config", default="configs/default.yaml")
-    p.add_argument("--steps", type=int, default=None, help="optimizer steps per variant (overrides train.steps)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--tasks", default="all")
-    p.add_argument("--trials", type=int, default=20)
-    p.add_argument("--conditions", default="normal", help="comma-separated: " + ", ".join(CONDITIONS))
+    p = sub.add_parser("export", help="a checkpoint to ship: rollout weights, config and statistics, no optimizer state")
+    p.add_argument("--ckpt", required=True, help="a checkpoint written by `train`")
+    p.add_argument("--out", required=True, help="the .pt file to write, e.g. checkpoints/foretac.pt")
+    p.add_argument("--raw", action="store_true", help="a weight-averaged run's raw weights instead of the average")
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("bench", help="the paper's evaluation in simulation: Tables I / II, Fig. 4 and 6 (bench.py)",
+                       description="collect -> experts -> train every variant (--protocol) with --train-seeds seeds -> "
+                                   "evaluate -> table1.md, table2.md, robustness.md/png, forecast.png, forecast_mae.json, "
+                                   "failures.md, bench.json. Rerun the same command to resume.")
+    p.add_argument("--preset", required=True, choices=("quick", "paper"),
+                   help="quick: minutes, a smoke-size model (what the tests run; its numbers measure nothing); "
+                        "paper: 70 demonstrations a task, 20 trials a task, hours on a CPU")
+    p.add_argument("--protocol", default="paper", choices=("paper", "scratch"),
+                   help="paper: a shared base vla, then LoRA fine-tunes with fully trained tactile modules (Sec. III-D); "
+                        "scratch: every variant from scratch")
+    p.add_argument("--train-seeds", type=int, default=1,
+                   help="training seeds per variant (foretac and vla get at least the preset's: 3 for paper)")
+    p.add_argument("--variants", default="all", help="comma-separated, from " + ", ".join(VARIANTS) + ", or all")
+    p.add_argument("--data", default=None, help="a folder written by `collect` to use instead of collecting one")
+    p.add_argument("--out", default=None, help="folder for data, runs and the report (default runs/bench_<preset>)")
+    p.add_argument("--report", default=None, help="folder for the report files (default: --out)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config overrides for every run")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("speed", help="throughput / latency / memory benchmark (prints JSON)")
     p.add_argument("--config", default="configs/default.yaml")
+    p.add_argument("--variant", default=None, help="one of " + ", ".join(VARIANTS) + " (overrides model.variant)")
     p.add_argument("--out", default=None, help="also write the JSON here")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.set_defaults(func=cmd_speed)
@@ -231,20 +249,32 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     import pipeline
 
-    pipeline.demo(args.out, device=args.device)
+    if args.from_scratch or not pipeline.SHIPPED.is_file():
+        pipeline.demo(args.out, device=args.device)
+    else:
+        pipeline.demo_checkpoint(args.out, device=args.device)
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    import foretac
+
+    check_writable(args.out, "--out", folder=False)
+    ck = foretac.export_checkpoint(args.ckpt, args.out, raw=args.raw)
+    size = Path(args.out).stat().st_size / 2 ** 20
+    print(f"exported {ck['extra']['variant']} (step {ck['step']}) -> {args.out} ({size:.1f} MiB)")
     return 0
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    import pipeline
+    import bench
 
-    variants = parse_names(args.variants, VARIANTS, "variant", all_word=None)
-    conditions = parse_names(args.conditions, CONDITIONS, "condition", all_word=None)
-    tasks = parse_names(args.tasks, TASKS, "task")
-
-    overrides = list(args.set) + ([f"train.steps={args.steps}"] if args.steps is not None else [])
-    pipeline.bench(args.data, args.out, variants, args.config, overrides, tasks, args.trials, conditions,
-                   args.device, progress=not args.no_progress)
+    variants = parse_names(args.variants, VARIANTS, "variant")
+    if args.data is not None and not Path(args.data).is_dir():
+        raise UserError(f"--data '{args.data}' is not a folder; pass a folder written by `collect`, or leave --data out "
+                        f"to collect one.")
+    bench.bench(args.preset, args.out or f"runs/bench_{args.preset}", args.protocol, args.train_seeds, variants,
+                args.data, args.report, args.device, list(args.set), progress=not args.no_progress)
     return 0
 
 
@@ -256,7 +286,8 @@ def cmd_speed(args: argparse.Namespace) -> int:
 
     if args.out:
         check_writable(args.out, "--out", folder=False)
-    res = pipeline.speed(args.config, device=args.device)
+    res = pipeline.speed(args.config, device=args.device,
+                         overrides=[f"model.variant={args.variant}"] if args.variant else ())
     text = json.dumps(res, indent=2)
     print(text)
     if args.out:

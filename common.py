@@ -27,7 +27,7 @@ from typing import Any, Iterator, Literal, Sequence
 TASKS = ("peg", "chip", "cap", "wipe")  # fixed order: collect's seed blocks and eval's seeds are indexed by it
 JOINTS = 6  # action layout of sim.py and robot.py: 6 joint targets, then the gripper command
 CONDITIONS = ("normal", "low_light", "clutter")  # paper Sec. IV-D: normal, low illumination, visual clutter
-Variant = Literal["foretac", "vla", "film", "gate", "concat", "cross", "cross_forecast"]  # config.ModelConfig.variant
+Variant = Literal["foretac", "vla", "film", "gate", "concat", "cross", "cross_forecast", "act"]  # config.ModelConfig.variant
 VARIANTS: tuple[str, ...] = typing.get_args(Variant)
 INSTRUCTIONS = {  # one sentence per task, the same in the simulator and on the real cell
     "peg": "insert the peg into the hole",

@@ -46,6 +46,7 @@ MODEL_INT_RANGES: dict[str, tuple[int, int, str]] = {
     "expert_width": (1, 4096, ""),
     "expert_layers": (1, 48, "with 0 the action expert would never read the observation"),
     "flow_steps": (1, 1000, "each Euler step is one pass of the action expert per query"),
+    "act_latent": (1, 1024, ""),
 }
 MAX_BATCH = 4096  # samples per optimizer step and process, 128x the default 32: larger is a typo, not a batch
 MAX_TRIALS = 10_000  # evaluate.eval_seed gives each task a block of 10,000 seeds; more trials would reuse the next task's
@@ -64,6 +65,7 @@ class ModelConfig:
         concat          tactile tokens appended to the prefix (Table II, row 2)
         cross           z_VL attends to z_Tac only, no forecasting (Table II, row 3)
         cross_forecast  z_VL attends to z_Tac + forecasting (Table II, row 4)
+        act             ACT (Zhao et al. 2023), no tactile input (Table I's fourth baseline; act.py)
     """
 
     variant: Variant = "foretac"
@@ -120,6 +122,9 @@ class ModelConfig:
     action_norm: Literal["dim", "step"] = "dim"  # quantile statistics of the delta chunks per action dim
     #   over all H steps ("dim", π0.5), or per chunk step and dim ("step"): a delta one step ahead is ~20x
     #   smaller than one 20 steps ahead, so with "dim" the executed first steps use a small part of [-1, 1]
+    # --- ACT only (act.py) ---
+    act_latent: int = 32  # Z, the CVAE's latent size (ACT: 32)
+    act_kl_weight: float = 10.0  # β of L1 + β·KL (ACT: 10)
     # --- LoRA (Sec. III-D); 0 means full fine-tuning ---
     lora_rank: int = 0
     lora_alpha: float = 16.0
@@ -163,6 +168,10 @@ class ModelConfig:
         if not 0.0 < self.lora_alpha <= 1024.0:  # also refuses nan
             bad.append(f"lora_alpha {self.lora_alpha} must lie in (0, 1024]: the adapters' output is scaled by "
                        f"lora_alpha / lora_rank (common values are 8 to 64)")
+        if not (math.isfinite(self.act_kl_weight) and self.act_kl_weight >= 0.0):
+            bad.append(f"act_kl_weight {self.act_kl_weight} must be a finite number >= 0 (ACT uses 10)")
+        if self.variant == "act" and self.lora_rank > 0:
+            bad.append("variant 'act' trains from scratch; LoRA (lora_rank > 0) applies to the VLA family only")
         if self.delta_gripper and not self.delta_actions:
             bad.append("delta_gripper needs delta_actions (set model.delta_actions=true)")
         if self.action_norm == "step" and not self.delta_actions:
@@ -178,7 +187,7 @@ class ModelConfig:
     # Which pieces a variant has; one place, read by the model and the tests.
     @property
     def uses_tactile(self) -> bool:
-        return self.variant != "vla"
+        return self.variant not in ("vla", "act")
 
     @property
     def uses_forecast(self) -> bool:
@@ -196,6 +205,10 @@ class TrainConfig:
     weight_decay: float = 0.01
     warmup_steps: int = 200  # capped at steps // 10 so that short runs are not all warmup
     grad_clip: float = 1.0
+    ema_decay: float = 0.0  # > 0 keeps an exponential moving average of the weights (Polyak averaging, as
+    #   diffusion_policy and openpi do), used for validation, best.pt and every rollout; the raw weights
+    #   stay in the checkpoint for --resume. The decay warms up as min(ema_decay, (1 + n)/(10 + n)).
+    #   configs/default.yaml sets 0.999 (results/: 50.0 % against 32.5 % for the same run's raw weights)
     seed: int = 0
     val_fraction: float = 0.1  # episodes held out for validation loss and forecast MAE
     log_every: int = 20
@@ -223,6 +236,9 @@ class TrainConfig:
                        f"1 - lr·weight_decay each step (typical values are 0.01 to 0.1)")
         if not (math.isfinite(self.grad_clip) and self.grad_clip > 0.0):
             bad.append(f"grad_clip {self.grad_clip} must be a finite number > 0")
+        if not 0.0 <= self.ema_decay < 1.0:  # also refuses nan
+            bad.append(f"ema_decay {self.ema_decay} must lie in [0, 1): 0 turns the weight average off, typical "
+                       f"values are 0.99 to 0.9999")
         if self.warmup_steps < 0:
             bad.append(f"warmup_steps {self.warmup_steps} must be >= 0")
         for k in ("log_every", "val_every", "ckpt_every", "val_batches"):
@@ -272,12 +288,25 @@ class Config:
                              f"the policy would run out of its chunk between queries")
 
 
+# A variant's own settings, applied over the YAML file and under --set: ACT is published with a query
+# every step and temporal ensembling exp(-0.01 i) (Zhao et al. 2023), not the VLA family's open-loop chunks.
+VARIANT_OVERRIDES: dict[str, tuple[str, ...]] = {"act": ("eval.replan=1", "eval.ensemble=0.01")}
+
+
 def load_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -> Config:
     """Read a YAML config (defaults when `path` is None) and apply "section.key=value" overrides.
 
+    Between the two come the variant's own settings (`VARIANT_OVERRIDES`), so `--set` still wins.
     An unknown key or a value of the wrong type raises `UserError` naming the key.
     """
     d = load_yaml(path) if path is not None else {}
+    model_section = d.get("model") if isinstance(d.get("model"), dict) else {}
+    variant = model_section.get("variant", ModelConfig.variant)
+    for ov in overrides:
+        keys, value = parse_override(ov)
+        if keys == ["model", "variant"]:
+            variant = value
+    overrides = [*VARIANT_OVERRIDES.get(str(variant), ()), *overrides]
     for ov in overrides:
         keys, value = parse_override(ov)
         node = d

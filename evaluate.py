@@ -29,7 +29,7 @@ import foretac
 import sim
 from common import TASKS, UserError, append_jsonl, atomic_path, atomic_write_text, format_table, output_dir, tally
 from config import Config, EvalConfig
-from foretac import ForeTacVLA
+from foretac import PolicyModule
 from train import make_dataset, to_device
 
 
@@ -48,7 +48,7 @@ class Policy:
       chunks differ only where the observation does; `fresh` draws new noise per query (π0).
     """
 
-    def __init__(self, model: ForeTacVLA, normalizer: data.Normalizer, replan: int, device: torch.device, seed: int = 0,
+    def __init__(self, model: PolicyModule, normalizer: data.Normalizer, replan: int, device: torch.device, seed: int = 0,
                  ensemble: float = 0.0, noise: str = "fresh"):
         if not 1 <= replan <= model.cfg.horizon:
             raise UserError(f"replan {replan} must lie between 1 and the model's chunk horizon {model.cfg.horizon}.")
@@ -67,7 +67,7 @@ class Policy:
         return cls.from_loaded(*foretac.load_checkpoint(path, device), device, replan)
 
     @classmethod
-    def from_loaded(cls, model: ForeTacVLA, cfg: Config, ck: dict, device: torch.device, replan: int | None = None,
+    def from_loaded(cls, model: PolicyModule, cfg: Config, ck: dict, device: torch.device, replan: int | None = None,
                     ensemble: float | None = None, noise: str | None = None) -> "Policy":
         """From the outputs of `foretac.load_checkpoint` (model, config, raw checkpoint); None keeps cfg.eval's."""
         e = cfg.eval
@@ -150,77 +150,62 @@ def forecast_errors(forecasts: list[tuple[int, np.ndarray]], tactile: np.ndarray
     return np.asarray(rows).reshape(-1, len(offsets))
 
 
-def _heldout_dataset(model: ForeTacVLA, normalizer: data.Normalizer, files: Sequence[str | Path]):
-    """The held-out episodes that still exist, as the model reads them; None without any."""
+def heldout_dataset(model: PolicyModule, normalizer: data.Normalizer, files: Sequence[str | Path]):
+    """The held-out episodes that still exist, as the model reads them (the caller closes it); None without any."""
     files = [Path(f) for f in files if Path(f).is_file()]
     return make_dataset(files, model.cfg, normalizer) if files else None
 
 
 @torch.no_grad()
-def heldout_forecast_mae(model: ForeTacVLA, normalizer: data.Normalizer, files: Sequence[str | Path],
-                         device: torch.device, batch_size: int = 64, max_windows: int = 4096, seed: int = 0,
-                         dataset: data.EpisodeDataset | None = None) -> dict | None:
+def heldout_forecast_mae(model: PolicyModule, ds: data.EpisodeDataset, device: torch.device, batch_size: int = 64,
+                         max_windows: int = 4096, seed: int = 0) -> dict | None:
     """Forecast MAE on held-out episodes (paper Sec. IV-C): |T̂_{t+o} − T_{t+o}| in normalized tactile
     units, averaged over taxels of both pads, per horizon and overall, over windows whose targets all
     lie inside the episode (no clamped targets). At most `max_windows` windows, drawn with `seed`.
-    `dataset`: those episodes already opened (`files` is then ignored; the caller closes it).
+    `ds`: the episodes as the model reads them (`heldout_dataset`).
     -> {"mean", "per_horizon", "windows", "episodes"} or None when there are no such windows."""
     c = model.cfg
     if not c.uses_forecast:
         return None
-    ds = dataset if dataset is not None else _heldout_dataset(model, normalizer, files)
-    if ds is None:
+    ep, t = ds.locate(np.arange(len(ds)))
+    rows = np.flatnonzero(t + max(c.forecast_offsets) < ds.lengths[ep])
+    if len(rows) == 0:
         return None
-    try:
-        ep, t = ds.locate(np.arange(len(ds)))
-        rows = np.flatnonzero(t + max(c.forecast_offsets) < ds.lengths[ep])
-        if len(rows) == 0:
-            return None
-        if len(rows) > max_windows:
-            rows = np.sort(np.random.default_rng(seed).choice(rows, max_windows, replace=False))
-        total = np.zeros(len(c.forecast_offsets))
-        for i in range(0, len(rows), batch_size):
-            batch = to_device(ds.get_batch(rows[i:i + batch_size]), device)
-            err = (model.forecast(batch) - batch["tactile_future"].float()).abs()  # [B, O, F, 7, 4]
-            total += err.mean(dim=(2, 3, 4)).sum(0).double().cpu().numpy()
-    finally:
-        if dataset is None:
-            ds.close()
+    if len(rows) > max_windows:
+        rows = np.sort(np.random.default_rng(seed).choice(rows, max_windows, replace=False))
+    total = np.zeros(len(c.forecast_offsets))
+    for i in range(0, len(rows), batch_size):
+        batch = to_device(ds.get_batch(rows[i:i + batch_size]), device)
+        err = (model.forecast(batch) - batch["tactile_future"].float()).abs()  # [B, O, F, 7, 4]
+        total += err.mean(dim=(2, 3, 4)).sum(0).double().cpu().numpy()
     per_h = total / len(rows)
     return {"mean": float(per_h.mean()), "per_horizon": per_h.tolist(), "windows": int(len(rows)),
             "episodes": len(ds.lengths)}
 
 
-def heldout_action_errors(model: ForeTacVLA, normalizer: data.Normalizer, files: Sequence[str | Path],
-                          device: torch.device, steps: int, batch_size: int = 64, max_windows: int = 1024,
-                          seed: int = 0, dataset: data.EpisodeDataset | None = None) -> dict | None:
+def heldout_action_errors(model: PolicyModule, ds: data.EpisodeDataset, device: torch.device, steps: int,
+                          batch_size: int = 64, max_windows: int = 1024, seed: int = 0) -> dict:
     """Where the policy loses precision: per task, the RMS error of each action dim over the first
     `steps` actions of a sampled chunk (what a rollout executes) against the demonstration's, on
     held-out episodes, in raw units (joints rad, gripper command). A teacher's choice the policy
     cannot tell apart (a DART detour, a multimodal move) counts as error too, so this bounds the
     policy's imprecision from above; the median is the typical error, the RMS weighs the rare large
-    ones (a grasp closed a few steps early). `dataset` as in `heldout_forecast_mae`.
-    -> {task: {"rmse": [A], "median_abs": [A], "actions": n}} or None without files."""
-    ds = dataset if dataset is not None else _heldout_dataset(model, normalizer, files)
-    if ds is None:
-        return None
+    ones (a grasp closed a few steps early). `ds` as in `heldout_forecast_mae`; its normalizer
+    converts back to raw units. -> {task: {"rmse": [A], "median_abs": [A], "actions": n}}."""
+    normalizer = ds.normalizer
     gen = torch.Generator(device=device).manual_seed(seed)
-    try:
-        rows = np.arange(len(ds))
-        if len(rows) > max_windows:
-            rows = np.sort(np.random.default_rng(seed).choice(rows, max_windows, replace=False))
-        errs: dict[str, list[np.ndarray]] = {}
-        for i in range(0, len(rows), batch_size):
-            batch = to_device(ds.get_batch(rows[i:i + batch_size]), device)
-            x = model.sample_actions(batch, gen).cpu().numpy()  # [B, H, A] normalized
-            gt = batch["actions"].float().cpu().numpy()  # [B, H, A]
-            err = (normalizer.unnormalize_actions(x) - normalizer.unnormalize_actions(gt))[:, :steps]  # raw
-            mask = batch["actions_mask"][:, :steps].cpu().numpy()  # [B, steps]
-            for b, task in enumerate(batch["task"]):
-                errs.setdefault(task, []).append(err[b][mask[b]].astype(np.float64))  # [n, A]
-    finally:
-        if dataset is None:
-            ds.close()
+    rows = np.arange(len(ds))
+    if len(rows) > max_windows:
+        rows = np.sort(np.random.default_rng(seed).choice(rows, max_windows, replace=False))
+    errs: dict[str, list[np.ndarray]] = {}
+    for i in range(0, len(rows), batch_size):
+        batch = to_device(ds.get_batch(rows[i:i + batch_size]), device)
+        x = model.sample_actions(batch, gen).cpu().numpy()  # [B, H, A] normalized
+        gt = batch["actions"].float().cpu().numpy()  # [B, H, A]
+        err = (normalizer.unnormalize_actions(x) - normalizer.unnormalize_actions(gt))[:, :steps]  # raw
+        mask = batch["actions_mask"][:, :steps].cpu().numpy()  # [B, steps]
+        for b, task in enumerate(batch["task"]):
+            errs.setdefault(task, []).append(err[b][mask[b]].astype(np.float64))  # [n, A]
     out = {}
     for t in sorted(errs):
         e = np.concatenate(errs[t])  # [N, A]
@@ -247,21 +232,90 @@ def rollout(env: Any, policy: Policy, seed: int, record: bool = False) -> dict:
             "tactile": np.stack(tactile), "frames": frames}
 
 
-def write_gif(path: Path, frames: list, fps: int = 20, every: int = 3) -> None:
-    """External and wrist views beside both pads' pressure maps, one frame every `every` steps."""
-    from PIL import Image  # matplotlib depends on pillow, so it is always there
+GIF_VIEW = 256  # px: each camera view is scaled up (nearest) to at least this size
+GIF_TAXEL = 16  # px per taxel of the measured pads
+GIF_SMALL_TAXEL = 6  # px per taxel of the forecast strip
 
-    def taxels(p: np.ndarray, h: int) -> np.ndarray:  # [7, 4] in [0, 1] -> [h, h·4/7, 3] heat map
-        rgb = np.stack([p, 0.3 * p, 1 - p], -1).clip(0, 1)  # blue (none) -> red (full scale)
-        img = (rgb * 255).astype(np.uint8)
-        return np.asarray(Image.fromarray(img).resize((max(1, h * 4 // 7), h), Image.NEAREST))
 
+def _pad_image(p: np.ndarray, px: int) -> Any:  # a PIL image
+    """One pad's 7×4 readings -> an RGB image, `px` pixels per taxel, on the one fixed colour scale of
+    every GIF: viridis over sqrt(reading) in [0, 1] (1 = the taxel's full scale), so light contacts show."""
+    from matplotlib import colormaps
+    from PIL import Image
+
+    rgb = colormaps["viridis"](np.sqrt(np.clip(np.asarray(p, np.float64), 0.0, 1.0)))[..., :3]  # [7, 4, 3]
+    img = Image.fromarray((rgb * 255).astype(np.uint8))
+    return img.resize((img.width * px, img.height * px), Image.NEAREST)
+
+
+def write_gif(path: Path, frames: list, fps: int = 20, every: int = 3, title: str = "", outcome: str = "",
+              forecasts: Sequence[tuple[int, np.ndarray]] = (), tactile: np.ndarray | None = None,
+              offsets: Sequence[int] = ()) -> None:
+    """An episode as a GIF a reader can follow, one frame every `every` control steps:
+
+        [caption: title · step t, and on the last frames the outcome]
+        [external view] [wrist view] [left pad | right pad, measured now]
+                                     [forecast strip: predicted / measured at t0+5 .. t0+20]
+
+    Views are scaled up (nearest) to >= GIF_VIEW px; the pads use one fixed colour scale (`_pad_image`).
+    With `forecasts` ((t0, T̂ [O, F, 7, 4]) of each query) and the episode's `tactile` [T, F, 7, 4], the
+    strip shows the newest query's forecast beside what the pads then measured (Fig. 4's comparison).
+    """
+    from PIL import Image, ImageDraw, ImageFont
+
+    font = ImageFont.load_default(size=14)
+    small = ImageFont.load_default(size=10)
+    V, C, Hi, Wi = np.asarray(frames[0][0]).shape
+    scale = max(1, -(-GIF_VIEW // Hi))  # ceil
+    view_w, view_h = Wi * scale, Hi * scale
+    pad_w, pad_h = 4 * GIF_TAXEL, 7 * GIF_TAXEL
+    side_w = max(2 * pad_w + 50, len(offsets) * (8 * GIF_SMALL_TAXEL + 12) + 70) if forecasts else 2 * pad_w + 50
+    cap_h = 26
+    W, H = V * view_w + side_w + 8 * V, cap_h + view_h
+    queries = [t0 for t0, _ in forecasts]
     pics = []
-    for images, tac in frames[::every]:
-        h = images.shape[-2]
-        views = [np.transpose(v, (1, 2, 0)) for v in images]  # V × [Hi, Wi, C]
-        pads = [taxels(np.asarray(tac[k]), h) for k in range(len(tac))]
-        pics.append(Image.fromarray(np.concatenate(views + pads, axis=1)))
+    idx = list(range(0, len(frames), every))
+    if idx[-1] != len(frames) - 1:
+        idx.append(len(frames) - 1)
+    for n, t in enumerate(idx):
+        images, tac = frames[t]
+        pic = Image.new("RGB", (W, H), (24, 24, 24))
+        draw = ImageDraw.Draw(pic)
+        for v in range(V):
+            view = Image.fromarray(np.transpose(np.asarray(images[v]), (1, 2, 0)))
+            pic.paste(view.resize((view_w, view_h), Image.NEAREST), (v * (view_w + 8), cap_h))
+        x0 = V * (view_w + 8)
+        for k, name in enumerate(("left pad", "right pad")):
+            draw.text((x0 + k * (pad_w + 10), cap_h + 2), name, fill=(220, 220, 220), font=small)
+            pic.paste(_pad_image(np.asarray(tac[k]), GIF_TAXEL), (x0 + k * (pad_w + 10), cap_h + 16))
+        bar_x = x0 + 2 * (pad_w + 10)  # the colour scale: reading 1 at the top, 0 at the bottom
+        pic.paste(_pad_image(np.linspace(1.0, 0.0, pad_h)[:, None] ** 2, 1).resize((8, pad_h)), (bar_x, cap_h + 16))
+        draw.text((bar_x + 11, cap_h + 12), "1", fill=(200, 200, 200), font=small)
+        draw.text((bar_x + 11, cap_h + 6 + pad_h), "0", fill=(200, 200, 200), font=small)
+        if forecasts:
+            q = max((i for i, t0 in enumerate(queries) if t0 <= t), default=None)
+            y0 = cap_h + 16 + pad_h + 8
+            sw, sh = 4 * GIF_SMALL_TAXEL, 7 * GIF_SMALL_TAXEL
+            draw.text((x0, y0), "forecast made at step " + (f"{queries[q]}" if q is not None else "-"),
+                      fill=(220, 220, 220), font=small)
+            for r, kind in enumerate(("pred.", "meas.")):
+                draw.text((x0, y0 + 26 + r * (sh + 4) + sh // 2 - 5), kind, fill=(200, 200, 200), font=small)
+            for j, o in enumerate(offsets):
+                cx = x0 + 40 + j * (2 * sw + 12)
+                draw.text((cx, y0 + 13), f"+{o}", fill=(200, 200, 200), font=small)
+                if q is None:
+                    continue
+                t0, pred = forecasts[q]
+                rows = [pred[j]] + ([tactile[t0 + o]] if tactile is not None and t0 + o < len(tactile) else [])
+                for r, pads in enumerate(rows):
+                    for k in range(2):
+                        pic.paste(_pad_image(pads[k], GIF_SMALL_TAXEL), (cx + k * (sw + 2), y0 + 26 + r * (sh + 4)))
+        draw.text((6, 5), f"{title} · step {t}", fill=(240, 240, 240), font=font)
+        if outcome and n >= len(idx) - max(1, fps):  # the outcome over the last second of the GIF
+            ok = outcome == "success"
+            draw.text((W - 8 - draw.textlength(outcome, font=font), 5), outcome, font=font,
+                      fill=(90, 220, 90) if ok else (240, 90, 80))
+        pics.append(pic.convert("P", palette=Image.ADAPTIVE, colors=128))
     with atomic_path(path) as tmp:
         pics[0].save(tmp, format="GIF", save_all=True, append_images=pics[1:], duration=int(1000 / fps), loop=0)
 
@@ -269,8 +323,11 @@ def write_gif(path: Path, frames: list, fps: int = 20, every: int = 3) -> None:
 def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str | Path, condition: str = "normal",
              seed: int | None = None, record_dir: str | Path | None = None, device: str = "auto",
              replan: int | None = None, make_env: Callable | None = None, progress: bool = True,
-             ensemble: float | None = None, noise: str | None = None) -> dict:
+             ensemble: float | None = None, noise: str | None = None, sim_overrides: dict | None = None) -> dict:
     """Closed-loop success of a checkpoint on `tasks` × `trials`; results appended as they come.
+
+    The simulator is set up as it was for the training data (the checkpoint's `sim_config`), with
+    `sim_overrides` (SimConfig fields) on top, e.g. shorter episodes for a smoke run.
 
     `out_dir/episodes.jsonl` gets one line per finished episode; a rerun with the same arguments
     skips the episodes already there, so a crash loses at most the running one. Writes
@@ -289,10 +346,12 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
         raise UserError(f"evaluation seed {min(used)} was used to collect the training data; pass a --seed far from "
                         f"the collection seeds (default {EvalConfig().seed}).")
     sim_cfg = None
-    if make_env is None and ck["extra"].get("sim_config") not in (None, "null"):
-        sim_cfg = sim.config_from(json.loads(ck["extra"]["sim_config"]))
+    if make_env is None:
+        trained = ck["extra"].get("sim_config")
+        settings = {**(json.loads(trained) if trained not in (None, "null") else {}), **(sim_overrides or {})}
+        sim_cfg = sim.config_from(settings) if settings else None
     run_id = {"ckpt": str(ckpt), "ckpt_step": int(ck["step"]), "condition": condition, "replan": policy.replan,
-              "ensemble": policy.ensemble, "noise": policy.noise}
+              "ensemble": policy.ensemble, "noise": policy.noise, "sim": sim_overrides or None}
     out = Path(out_dir)
     log = out / "episodes.jsonl"
     done = {}
@@ -334,7 +393,10 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
                 append_jsonl(log, rec)
                 rows.append(rec)
                 if record_dir is not None:
-                    write_gif(Path(record_dir) / f"{task}_{s}_{'ok' if r['success'] else 'fail'}.gif", r["frames"])
+                    outcome = "success" if r["success"] else f"failed: {r['info'].get('failure') or 'not done in time'}"
+                    write_gif(Path(record_dir) / f"{task}_{s}_{'ok' if r['success'] else 'fail'}.gif", r["frames"],
+                              title=f"{task} · {cfg.model.variant}", outcome=outcome, forecasts=policy.forecasts,
+                              tactile=r["tactile"], offsets=offsets if policy.forecasts else ())
                 bar.update(1)
                 bar.set_postfix(success=f"{sum(x['success'] for x in rows)}/{len(rows)}")
         finally:
@@ -343,11 +405,11 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
                 env.close()
     bar.close()
     results = summarize(rows, tasks, cfg.model.variant, condition, str(ckpt))
-    ds = _heldout_dataset(policy.model, policy.normalizer, ck["extra"].get("val_files", []))
+    ds = heldout_dataset(policy.model, policy.normalizer, ck["extra"].get("val_files", []))
     if ds is not None:  # opened once for both measurements
         try:
-            heldout = heldout_forecast_mae(policy.model, policy.normalizer, [], dev, dataset=ds)
-            errors = heldout_action_errors(policy.model, policy.normalizer, [], dev, policy.replan, dataset=ds)
+            heldout = heldout_forecast_mae(policy.model, ds, dev)
+            errors = heldout_action_errors(policy.model, ds, dev, policy.replan)
         finally:
             ds.close()
         if heldout is not None:

@@ -462,8 +462,57 @@ class ActionExpert(nn.Module):
 # =============================================================================================
 # The whole model
 # =============================================================================================
-class ForeTacVLA(nn.Module):
-    """The policy of Fig. 1 and every baseline of Tables I/II, chosen by `cfg.variant`.
+class PolicyModule(nn.Module):
+    """What training and rollouts ask of a policy network; ForeTacVLA and act.ACT implement it.
+
+    Subclasses define `loss(batch, progress, generator) -> (loss, metrics)` and
+    `sample_with_forecast(obs, generator) -> (actions [B, H, A], T̂ or None)`, and hold `cfg` (ModelConfig).
+    """
+
+    cfg: ModelConfig
+
+    def forward(self, batch: dict, progress: float, generator: torch.Generator | None = None):
+        """The training loss; exists so DistributedDataParallel can wrap the model (it calls forward)."""
+        return self.loss(batch, progress, generator)
+
+    @torch.no_grad()
+    def sample_actions(self, obs: dict, generator: torch.Generator | None = None) -> torch.Tensor:
+        """An action chunk [B, H, A] (normalized actions). `generator` must live on the model's device."""
+        return self.sample_with_forecast(obs, generator)[0]
+
+    def load_init(self, state: dict[str, torch.Tensor]) -> tuple[list[str], list[str]]:
+        """Initialize from another model's weights (e.g. a trained `vla` before adding touch).
+
+        Copies every tensor whose name and shape match; LoRA adapters and modules the source lacks
+        keep their fresh initialization. -> (loaded names, names left at initialization).
+        A shape mismatch on a shared name means an incompatible config and is a UserError.
+        """
+        own = self.state_dict()
+        bad = reshaped_tensors(own, state)
+        if bad:
+            raise UserError(f"the init checkpoint does not fit this model (e.g. '{bad[0]}' has shape "
+                            f"{list(state[bad[0]].shape)}, expected {list(own[bad[0]].shape)}); use the same backbone sizes (width, stem_channels, layers).")
+        loaded = [k for k in own if k in state]
+        with torch.no_grad():
+            for k in loaded:
+                own[k].copy_(state[k])
+        return loaded, [k for k in own if k not in state]
+
+    def num_params(self, trainable_only: bool = False) -> int:
+        return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
+
+
+def build_model(cfg: Config | ModelConfig) -> PolicyModule:
+    """The network of `cfg.variant`: `act.ACT` for `act`, `ForeTacVLA` for the VLA family."""
+    m = cfg.model if isinstance(cfg, Config) else cfg
+    if m.variant == "act":
+        import act  # act.py builds on this file's blocks, so it is imported when asked for
+        return act.ACT(m)
+    return ForeTacVLA(m)
+
+
+class ForeTacVLA(PolicyModule):
+    """The policy of Fig. 1 and every VLA-family baseline of Tables I/II, chosen by `cfg.variant` (ACT is act.py).
 
     `ForeTacVLA(cfg)` takes the whole `Config` or just its `ModelConfig`; only the model part is used.
     Training: `loss(batch, progress) -> (loss, metrics)`. Rollouts: `sample_actions(obs)`, `forecast(obs)`.
@@ -574,25 +623,14 @@ class ForeTacVLA(nn.Module):
         metrics["gt_future"] = float(use_gt)
         return loss, metrics
 
-    def forward(self, batch: dict, progress: float, generator: torch.Generator | None = None):
-        """The training loss; exists so DistributedDataParallel can wrap the model (it calls forward)."""
-        return self.loss(batch, progress, generator)
-
-    # ---- inference doors ------------------------------------------------------------------------
-    @torch.no_grad()
-    def sample_actions(self, obs: dict, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Integrate the flow from noise (t=1) to an action chunk (t=0) with `flow_steps` Euler steps.
-
-        The prefix and its keys/values are computed once and reused at every step. -> [B, H, A]
-        (normalized actions). `generator` must live on the model's device.
-        """
-        return self.sample_with_forecast(obs, generator)[0]
-
+    # ---- inference doors (`sample_actions` is PolicyModule's) -----------------------------------
     @torch.no_grad()
     def sample_with_forecast(self, obs: dict, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """`sample_actions` and `forecast` from one prefix pass, as a controller wants them.
+        """Integrate the flow from noise (t=1) to an action chunk (t=0) with `flow_steps` Euler steps, and
+        forecast, from one prefix pass, as a controller wants them; the prefix and its keys/values are
+        computed once and reused at every step.
 
-        -> (actions [B, H, A], T̂ [B, O, F, 7, 4] or None for variants without a forecaster).
+        -> (actions [B, H, A] normalized, T̂ [B, O, F, 7, 4] or None for variants without a forecaster).
         """
         c = self.cfg
         prefix, prefix_mask, delta = self._prefix(obs)
@@ -616,28 +654,6 @@ class ForeTacVLA(nn.Module):
             raise ValueError(f"variant '{self.cfg.variant}' has no tactile forecaster; only foretac and cross_forecast forecast.")
         _, _, delta = self._prefix(obs)
         return obs["tactile"][:, -1:].float() + delta
-
-    # ---- parameters -----------------------------------------------------------------------------
-    def load_init(self, state: dict[str, torch.Tensor]) -> tuple[list[str], list[str]]:
-        """Initialize from another model's weights (e.g. a trained `vla` before adding touch).
-
-        Copies every tensor whose name and shape match; LoRA adapters and modules the source lacks
-        keep their fresh initialization. -> (loaded names, names left at initialization).
-        A shape mismatch on a shared name means an incompatible config and is a UserError.
-        """
-        own = self.state_dict()
-        bad = reshaped_tensors(own, state)
-        if bad:
-            raise UserError(f"the init checkpoint does not fit this model (e.g. '{bad[0]}' has shape "
-                            f"{list(state[bad[0]].shape)}, expected {list(own[bad[0]].shape)}); use the same backbone sizes (width, stem_channels, layers).")
-        loaded = [k for k in own if k in state]
-        with torch.no_grad():
-            for k in loaded:
-                own[k].copy_(state[k])
-        return loaded, [k for k in own if k not in state]
-
-    def num_params(self, trainable_only: bool = False) -> int:
-        return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
 
 
 # =============================================================================================
@@ -679,9 +695,14 @@ def apply_lora(module: nn.Module, rank: int, alpha: float) -> None:
 # =============================================================================================
 # Checkpoints: weights, full config, normalization statistics and the step, loadable weights_only
 # =============================================================================================
-def save_checkpoint(path: str | Path, model: ForeTacVLA, cfg: Config, normalizer: dict, step: int,
-                    optimizer: dict | None = None, extra: dict | None = None) -> None:
-    """Write a self-contained checkpoint atomically (temporary file + rename)."""
+def save_checkpoint(path: str | Path, model: PolicyModule, cfg: Config, normalizer: dict, step: int,
+                    optimizer: dict | None = None, extra: dict | None = None,
+                    train_model: PolicyModule | None = None) -> None:
+    """Write a self-contained checkpoint atomically (temporary file + rename).
+
+    `model` holds the weights a rollout uses ("model"); with a weight average (`train.ema_decay`) the
+    raw weights the optimizer updates go in as `train_model` ("train_model"), for --resume only.
+    """
     model = getattr(model, "module", model)  # unwrap DistributedDataParallel
     payload = {
         "format": CHECKPOINT_FORMAT,
@@ -692,8 +713,34 @@ def save_checkpoint(path: str | Path, model: ForeTacVLA, cfg: Config, normalizer
         "optimizer": optimizer,
         "extra": extra or {},
     }
+    if train_model is not None:
+        train_model = getattr(train_model, "module", train_model)
+        payload["train_model"] = {k: v.detach().cpu() for k, v in train_model.state_dict().items()}
     with atomic_path(path) as tmp:
         torch.save(payload, tmp)
+
+
+EXPORT_EXTRA = ("variant", "data_seeds", "sim_config", "condition", "expert", "best_val")  # what a rollout needs
+
+
+def export_checkpoint(src: str | Path, dst: str | Path, raw: bool = False) -> dict:
+    """A checkpoint to ship: the rollout weights, the config, the normalization and what evaluation
+    checks (the training data's seeds, its simulator settings), without the optimizer state, the raw
+    weights of a weight-averaged run or the training run's file lists. `raw` exports a weight-averaged
+    run's raw weights as the rollout weights instead (to compare the two). -> what was written."""
+    ck = read_checkpoint(src)
+    if raw and "train_model" not in ck:
+        raise UserError(f"checkpoint '{src}' has no raw weights apart from its rollout weights (it was trained "
+                        f"without train.ema_decay); export it without --raw.")
+    extra = {k: ck["extra"][k] for k in EXPORT_EXTRA if k in ck["extra"]}
+    extra["exported_from"] = {"path": Path(src).name, "step": int(ck["step"]), "raw_weights": raw,
+                              "data": Path(str(ck["extra"].get("data", ""))).name}
+    weights = ck["train_model"] if raw else ck["model"]
+    payload = {"format": CHECKPOINT_FORMAT, "config": ck["config"], "model": weights, "normalizer": ck["normalizer"],
+               "step": ck["step"], "optimizer": None, "extra": extra}
+    with atomic_path(dst) as tmp:
+        torch.save(payload, tmp)
+    return payload
 
 
 def read_checkpoint(path: str | Path) -> dict:
@@ -723,11 +770,11 @@ def checkpoint_config(ck: dict) -> Config:
     return from_dict(Config, ck["config"])
 
 
-def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[ForeTacVLA, Config, dict]:
+def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[PolicyModule, Config, dict]:
     """-> (model in eval mode on `device`, its Config, the raw checkpoint dict). Checks that weights fit the config."""
     ck = read_checkpoint(path)
     cfg = checkpoint_config(ck)
-    model = ForeTacVLA(cfg)
+    model = build_model(cfg)
     own = model.state_dict()
     missing = sorted(set(own) - set(ck["model"]))
     unexpected = sorted(set(ck["model"]) - set(own))

@@ -1,22 +1,20 @@
-"""The multi-stage jobs built from collect.py, train.py and evaluate.py: what `cli.py demo`, `bench`
-and `speed` run.
+"""The multi-stage jobs built from collect.py, train.py and evaluate.py: what `cli.py demo` and
+`speed` run (the paper's evaluation, `cli.py bench`, is bench.py).
 
-- `demo(...)`: collect -> train -> eval on the small built-in setting `DEMO`; every stage resumes.
-- `bench(...)`: train (or resume, or reuse a finished run) and evaluate several variants on one
-  dataset under several conditions (the paper's Tables I / II), with `bench.json` and a bar plot.
+- `demo_checkpoint(...)`: evaluate the shipped checkpoint and record GIFs (`cli.py demo`).
+- `demo(...)`: collect -> train -> eval on the small built-in setting `DEMO`; every stage resumes
+  (`cli.py demo --from-scratch`, and `demo` when no checkpoint is shipped).
 - `speed(...)`: training throughput with and without the data pipeline, `sample_actions` latency,
   simulator steps/s and peak memory.
 """
 from __future__ import annotations
 
-import json
 import statistics
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Callable, Sequence
 
-import numpy as np
 import torch
 
 import collect
@@ -26,9 +24,9 @@ import foretac
 import sim
 import synthetic
 import train
-from common import TASKS, UserError, atomic_path, atomic_write_text, output_dir
-from config import MAX_TRIALS, load_config
-from foretac import ForeTacVLA
+from common import TASKS, output_dir
+from config import load_config
+
 
 # =============================================================================================
 # the one-command demo
@@ -44,6 +42,24 @@ DEMO = {  # a setting small enough for a few CPU minutes that still runs every s
     # finding objects offset by the full task's 2-4 cm from 64-pixel images takes more demonstrations.
     "sim": {"pose_scale": 0.0},
 }
+
+
+SHIPPED = Path(__file__).resolve().with_name("checkpoints") / "foretac.pt"  # `cli.py demo` starts from it
+SHIPPED_TRIALS = 3  # rollouts per task of the shipped checkpoint in `demo`
+
+
+def demo_checkpoint(out_dir: str | Path, ckpt: str | Path = SHIPPED, trials: int = SHIPPED_TRIALS,
+                    device: str = "auto", progress: bool = True) -> dict:
+    """Evaluate a trained checkpoint (by default the shipped one) on every task and record each episode
+    as a GIF: what `cli.py demo` does when `checkpoints/foretac.pt` is there. -> the evaluation results."""
+    out = output_dir(out_dir, "demo")
+    t0 = time.perf_counter()
+    print(f"evaluating {ckpt} on {trials} closed-loop trials per task, recording GIFs -> {out / 'gifs'}")
+    res = evaluate.evaluate(ckpt, TASKS, trials, out / "eval", record_dir=out / "gifs", device=device, progress=progress)
+    print(evaluate.results_table([res]))
+    print(f"done in {time.perf_counter() - t0:.0f} s. GIFs: {out / 'gifs'}  results: {out / 'eval' / 'results.json'}\n"
+          f"`python cli.py demo --from-scratch` collects, trains and evaluates a model of your own.")
+    return res
 
 
 def demo(out_dir: str | Path, device: str = "auto", settings: dict | None = None, progress: bool = True) -> dict:
@@ -73,102 +89,26 @@ def demo(out_dir: str | Path, device: str = "auto", settings: dict | None = None
     return res
 
 
-# =============================================================================================
-# bench: train and evaluate several variants on one dataset (the paper's Tables I / II)
-# =============================================================================================
 def _peak_rss_mb() -> float:
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux reports KiB
 
 
-def bench(data_dir: str | Path, out_dir: str | Path, variants: Sequence[str], config: str | Path,
-          overrides: Sequence[str] = (), tasks: Sequence[str] = TASKS, trials: int = 20,
-          conditions: Sequence[str] = ("normal",), device: str = "auto", make_env: Callable | None = None,
-          progress: bool = True) -> dict:
-    """For each variant: train (or resume, or reuse a finished run), then evaluate under each condition.
-
-    Writes `out_dir/bench.json` (after every evaluation, so partial results survive) and
-    `out_dir/bench.png` (success per task with 95 % intervals). -> the bench dict.
-    """
-    if not 1 <= trials <= MAX_TRIALS:
-        raise UserError(f"--trials must lie in 1..{MAX_TRIALS}, got {trials}: each task has a block of {MAX_TRIALS} "
-                        f"evaluation seeds.")
-    # Every config, and the data where a run is still to start, is checked before any folder is made.
-    cfgs = {v: load_config(config, [f"model.variant={v}", f"device={device}", *overrides]) for v in variants}
-    if not all((Path(out_dir) / v / "last.pt").exists() for v in variants):
-        meta = data.read_metadata(data_dir)
-        for cfg in cfgs.values():
-            data.check_metadata(meta, image_size=cfg.model.image_size, n_cams=cfg.model.n_cams,
-                                state_dim=cfg.model.state_dim, action_dim=cfg.model.action_dim)
-    out = output_dir(out_dir, "bench")
-    report: dict[str, Any] = {"data": str(data_dir), "tasks": list(tasks), "trials": trials, "runs": {}}
-    if (out / "bench.json").exists():  # keep the variants of earlier bench calls into the same folder
-        old = json.loads((out / "bench.json").read_text())
-        if old.get("tasks") == list(tasks) and old.get("trials") == trials:
-            report["runs"] = old.get("runs", {})
-    for v, cfg in cfgs.items():
-        run = out / v
-        last = run / "last.pt"
-        done = last.exists() and foretac.read_checkpoint(last)["step"] >= cfg.train.steps
-        if not done:
-            train.train(data_dir, run, cfg, resume=last.exists(), progress=progress)
-        summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
-        entry = {"train": summary, "eval": {}}
-        for cond in conditions:
-            entry["eval"][cond] = evaluate.evaluate(last, tasks, trials, run / f"eval_{cond}", condition=cond,
-                                                    device=device, make_env=make_env, progress=progress)
-            report["runs"][v] = entry
-            report["peak_rss_mb"] = round(_peak_rss_mb(), 1)
-            atomic_write_text(out / "bench.json", json.dumps(report, indent=2))
-    results = [e["eval"][c] for e in report["runs"].values() for c in conditions if c in e["eval"]]
-    print(evaluate.results_table(results))
-    plot_bench(results, out / "bench.png")
-    print(f"bench: {out / 'bench.json'}, {out / 'bench.png'}")
-    return report
-
-
-def plot_bench(results: Sequence[dict], path: Path) -> None:
-    """Grouped bars: success rate per task (and the average) for each variant/condition, with 95 % Wilson intervals."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    tasks = list(results[0]["tasks"]) + ["average"]
-    fig, ax = plt.subplots(figsize=(1.6 * len(tasks) + 2, 3.2))
-    width = 0.8 / len(results)
-    for i, r in enumerate(results):
-        cells = [r["tasks"][t] for t in tasks[:-1]] + [r["average"]]
-        rates = np.array([c["rate"] for c in cells])
-        err = np.array([[c["rate"] - c["ci95"][0], c["ci95"][1] - c["rate"]] for c in cells]).T
-        xs = np.arange(len(tasks)) + (i - (len(results) - 1) / 2) * width
-        ax.bar(xs, 100 * rates, width, yerr=100 * err, capsize=3, label=f"{r['variant']} ({r['condition']})")
-    ax.set_xticks(np.arange(len(tasks)), tasks)
-    ax.set_ylabel("success (%)")
-    ax.set_ylim(0, 105)
-    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
-    ax.set_title(f"closed-loop success, {results[0]['average']['trials'] // max(1, len(tasks) - 1)} trials per task")
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
-    plt.close(fig)
-
-
 # =============================================================================================
 # speed benchmark
 # =============================================================================================
 def speed(config: str | Path, device: str = "auto", steps: int = 30, latency_calls: int = 100,
-          sim_steps: int = 600, data_dir: str | Path | None = None) -> dict:
+          sim_steps: int = 600, data_dir: str | Path | None = None, overrides: Sequence[str] = ()) -> dict:
     """Training samples/s on synthetic batches (model only) and through the data pipeline of `data_dir`
     (default: a synthetic dataset of 8 episodes × 300 steps), `sample_actions` latency, simulator
     steps/s against the raw PyBullet bound, and peak memory -> one JSON-able dict."""
-    cfg = load_config(config)
+    cfg = load_config(config, overrides)
     dev = foretac.resolve_device(device if device != "auto" else cfg.device)
     m, tc = cfg.model, cfg.train
     B = tc.batch_size
     torch.manual_seed(0)
-    model = ForeTacVLA(cfg).to(dev).train()
+    model = foretac.build_model(cfg).to(dev).train()
     opt = train.make_optimizer(model, tc)
     params = train.trainable_parameters(model)
     gen = torch.Generator(device=dev).manual_seed(0)

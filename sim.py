@@ -43,8 +43,10 @@ Design choices
   otherwise lets held objects slide out slowly; Bullet combines friction coefficients by multiplying.
   Table friction 0.6.
 - **Conditions** (paper Sec. IV-D): `low_light` scales the images by 0.3 and adds Gaussian noise (sigma 6
-  grey levels, the gain noise of a dark scene); `clutter` adds 3-6 static task-irrelevant objects outside
-  the task's working area. Neither changes the hidden variables or the success check.
+  grey levels, the gain noise of a dark scene); `clutter` puts 4-7 static task-irrelevant objects into the
+  workspace, around and between the task objects, about half of them look-alikes of the task's objects,
+  never inside the room the task needs (`Task.keep_out`). Neither changes the hidden variables or the
+  success check.
 
 Every physical parameter is a field of `SimConfig` with the reason for its value. Imports `tasks.py`,
 `kinematics.py` and `common.py`, nothing of the model (torch-free).
@@ -57,7 +59,7 @@ import os
 import tempfile
 import time
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -184,6 +186,14 @@ def load_config(path: str | os.PathLike | None = None) -> SimConfig:
     Unknown keys and wrong types are `common.UserError`s naming the key.
     """
     return SimConfig() if path is None else from_dict(SimConfig, load_yaml(path))
+
+
+def segment_distance(p: Sequence[float], a: Sequence[float], b: Sequence[float]) -> float:
+    """Distance on the table from point p to the segment a-b (a point when a == b), all (x, y)."""
+    p, a, b = (np.asarray(v, np.float64) for v in (p, a, b))
+    ab = b - a
+    u = 0.0 if not ab.any() else float(np.clip(np.dot(p - a, ab) / np.dot(ab, ab), 0.0, 1.0))
+    return float(np.linalg.norm(p - (a + u * ab)))
 
 
 def config_from(overrides: dict | None) -> SimConfig:
@@ -467,24 +477,45 @@ class Env:
         pb.setJointMotorControl2(self.robot, self.finger_links[1], pb.VELOCITY_CONTROL, force=0, physicsClientId=cid)
 
     def _add_clutter(self, rng: np.random.Generator) -> None:
-        """3-6 static, task-irrelevant objects outside the task's keep-out discs."""
-        keep = self.task.keep_out() + [(0.0, 0.0, 0.22)]  # and off the robot base
-        n, placed, tries = int(rng.integers(3, 7)), 0, 0
-        while placed < n and tries < 200:
+        """4-7 static, task-irrelevant objects in the workspace, around and between the task objects (paper
+        Fig. 5): none within the task's keep-out capsules (its objects, the fingers' room and the tool's path)
+        nor on another, about half of them look-alikes of the task's own objects (their shape and colour,
+        0.8-1.2x their size), the rest random boxes and cylinders. Drawn after the task, so the hidden
+        variables are those of the same seed without clutter."""
+        capsules = self.task.keep_out()
+        pts = np.array([c[:2] for c in capsules] + [c[2:4] for c in capsules])  # [2n, 2]
+        x_lo, y_lo = np.maximum(pts.min(0) - 0.12, (0.25, -0.38))
+        x_hi, y_hi = np.minimum(pts.max(0) + 0.12, (0.78, 0.38))
+        capsules = capsules + [(0.0, 0.0, 0.0, 0.0, 0.22)]  # and off the robot's base
+        looks = self.task.looks()
+        n, placed, tries = int(rng.integers(4, 8)), [], 0
+        while len(placed) < n and tries < 500:
             tries += 1
-            x, y = rng.uniform(0.25, 0.75), rng.uniform(-0.35, 0.35)
-            if any((x - kx) ** 2 + (y - ky) ** 2 < kr ** 2 for kx, ky, kr in keep):
-                continue
-            rgba = (*rng.uniform(0.1, 1.0, 3), 1.0)
-            if rng.random() < 0.5:
-                half = rng.uniform(0.01, 0.03, 3)
-                _body(self.cid, "box", tuple(half), (x, y, half[2]), rgba,
-                      orn=pb.getQuaternionFromEuler((0, 0, rng.uniform(0, math.pi))))
+            if looks and rng.random() < 0.5:
+                shape, size, rgba = looks[int(rng.integers(len(looks)))]
+                size = tuple(float(v) * rng.uniform(0.8, 1.2) for v in size)
             else:
-                r, h = rng.uniform(0.01, 0.025), rng.uniform(0.02, 0.07)
-                _body(self.cid, "cyl", (r, h), (x, y, h / 2), rgba)
-            keep.append((x, y, 0.05))
-            placed += 1
+                rgba = (*rng.uniform(0.1, 1.0, 3), 1.0)
+                shape = "box" if rng.random() < 0.5 else "cyl"
+                size = tuple(rng.uniform(0.01, 0.03, 3)) if shape == "box" else (rng.uniform(0.01, 0.025), rng.uniform(0.02, 0.06))
+            if shape == "box":
+                size = (size[0], size[1], min(size[2], 0.03))  # at most 6 cm tall
+                footprint = math.hypot(size[0], size[1])
+            else:
+                size = (size[0], min(size[1], 0.06))
+                footprint = size[0]
+            x, y = rng.uniform(x_lo, x_hi), rng.uniform(y_lo, y_hi)
+            if any(segment_distance((x, y), c[:2], c[2:4]) < c[4] + footprint for c in capsules):
+                continue
+            if any(math.hypot(x - px, y - py) < pr + footprint + 0.01 for px, py, pr in placed):
+                continue
+            if shape == "box":
+                body = _body(self.cid, "box", size, (x, y, size[2]), rgba,
+                             orn=pb.getQuaternionFromEuler((0, 0, rng.uniform(0, math.pi))))
+            else:
+                body = _body(self.cid, "cyl", size, (x, y, size[1] / 2), rgba)
+            placed.append((x, y, footprint))
+            self.clutter.append(body)
 
     def reset(self, seed: int | None = None) -> tuple[dict, dict]:
         """Rebuild the scene for episode `seed` (everything random comes from one local Generator; None = 0)."""
@@ -527,6 +558,7 @@ class Env:
         else:
             for f in self.finger_links:
                 pb.resetJointState(self.robot, f, grip_q, physicsClientId=cid)
+        self.clutter: list[int] = []  # body ids of the distractors
         if self.condition == "clutter":
             self._add_clutter(self.rng)
         self.steps, self.clipped_total = 0, 0

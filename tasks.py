@@ -206,8 +206,15 @@ class Task:
         env = self.env
         return all(_contact_force(self.cid, env.robot, body, f, link) > 0 for f in env.finger_links)
 
-    def keep_out(self) -> list[tuple[float, float, float]]:
-        """(x, y, radius) discs clutter must avoid."""
+    def keep_out(self) -> list[tuple[float, float, float, float, float]]:
+        """Capsules (x0, y0, x1, y1, radius) on the table that clutter must stay out of: each task object
+        with the room the open fingers need around it, and the tool's path between its working points
+        (a disc is a capsule of zero length)."""
+        return []
+
+    def looks(self) -> list[tuple[str, tuple, tuple]]:
+        """(shape, size, rgba) of the task's own objects ("box": half extents, "cyl": (radius, height)), so
+        that clutter can put look-alikes beside them."""
         return []
 
 
@@ -266,7 +273,11 @@ class PegTask(Task):
         return "peg jammed in the hole" if over else "peg missed the hole"
 
     def keep_out(self):
-        return [(self.true_xy[0], self.true_xy[1], 0.12), (self.start_tcp[0], self.start_tcp[1], 0.08)]
+        (sx, sy), (hx, hy), (tx, ty) = self.start_tcp[:2], self.visible["hole_xy"], self.true_xy
+        return [(tx, ty, tx, ty, 0.085), (sx, sy, hx, hy, 0.07), (sx, sy, tx, ty, 0.07)]
+
+    def looks(self):
+        return [("box", self.PEG_HALF, (0.8, 0.2, 0.2, 1)), ("box", (0.045, 0.045, 0.015), (0.6, 0.62, 0.66, 1))]
 
 
 class ChipTask(Task):
@@ -342,9 +353,11 @@ class ChipTask(Task):
         return "chip not picked up" if near_start and not lifted else "chip dropped"
 
     def keep_out(self):
-        v = self.visible
-        return [(v["chip_xy"][0], v["chip_xy"][1], 0.1), (v["tray_xy"][0], v["tray_xy"][1], 0.12),
-                (self.start_tcp[0], self.start_tcp[1], 0.08)]
+        (sx, sy), (cx, cy), (tx, ty) = self.start_tcp[:2], self.visible["chip_xy"], self.visible["tray_xy"]
+        return [(cx, cy, cx, cy, 0.07), (tx, ty, tx, ty, 0.09), (sx, sy, cx, cy, 0.07), (cx, cy, tx, ty, 0.07)]
+
+    def looks(self):
+        return [("box", self.CHIP_HALF, (0.15, 0.5, 0.25, 1)), ("box", (0.05, 0.04, 0.0075), (0.3, 0.3, 0.75, 1))]
 
 
 class CapTask(Task):
@@ -413,8 +426,11 @@ class CapTask(Task):
         return "cap not lifted in time" if self._held(self.bottle, link=1) else "cap dropped"  # link 1: the cap
 
     def keep_out(self):
-        xy = self.visible["bottle_xy"]
-        return [(xy[0], xy[1], 0.12), (self.start_tcp[0], self.start_tcp[1], 0.08)]
+        (sx, sy), (bx, by) = self.start_tcp[:2], self.visible["bottle_xy"]
+        return [(bx, by, bx, by, 0.08), (sx, sy, bx, by, 0.07)]
+
+    def looks(self):
+        return [("cyl", (0.03, 0.06), (0.2, 0.55, 0.3, 1)), ("cyl", (self.CAP_R, self.CAP_H), (0.9, 0.85, 0.2, 1))]
 
 
 class WipeTask(Task):
@@ -506,7 +522,13 @@ class WipeTask(Task):
         return "strip not wiped" if self._held(self.eraser) else "eraser dropped"
 
     def keep_out(self):
-        return [(self.visible["board_x"], self.visible["board_y"], 0.2), (self.start_tcp[0], self.start_tcp[1], 0.08)]
+        (sx, sy), xc, yb = self.start_tcp[:2], self.visible["board_x"], self.visible["board_y"]
+        return [(xc - 0.17, yb + 0.03, xc + 0.17, yb + 0.03, 0.045),  # the board, its frame and mount
+                (xc - 0.15, yb - 0.03, xc + 0.15, yb - 0.03, 0.07),  # the stroke along the strip
+                (sx, sy, xc - 0.12, yb - 0.03, 0.07)]  # the approach
+
+    def looks(self):
+        return [("box", self.HANDLE[0], (0.55, 0.35, 0.2, 1)), ("box", (0.008, 0.008, 0.003), (0.1, 0.2, 0.7, 1))]
 
 
 TASK_CLASSES = {"peg": PegTask, "chip": ChipTask, "cap": CapTask, "wipe": WipeTask}

@@ -5,7 +5,9 @@
   validation, the held-out forecast MAE and the speed benchmark all read through it.
 - `train(...)`: AdamW, linear warmup + cosine decay (`lr_at`), gradient clipping, the curriculum
   switch at `model.curriculum_switch` of the steps (the model reads `progress = step / steps`),
-  JSONL log, validation loss + forecast MAE (`validate`), atomic checkpoints (`last.pt`, `best.pt`),
+  optional weight averaging (`WeightAverage`, `train.ema_decay`: the average is what validation, the
+  checkpoints' "model" and rollouts use), JSONL log, validation loss + forecast MAE (`validate`),
+  atomic checkpoints (`last.pt`, `best.pt`),
   exact resume, NaN stop, and DistributedDataParallel when launched by torchrun (gloo on CPU, nccl
   on GPU).
 - Every optimizer step reseeds its flow-time and noise draws from (seed, rank, step) (`step_seed`),
@@ -31,7 +33,7 @@ import data
 import foretac
 from common import UserError, append_jsonl, atomic_write_text, output_dir
 from config import Config, ModelConfig, TrainConfig, config_diff
-from foretac import ForeTacVLA
+from foretac import PolicyModule
 
 
 def make_dataset(files: Sequence[str | os.PathLike], model_cfg: ModelConfig, normalizer: data.Normalizer | None = None,
@@ -62,12 +64,12 @@ def to_device(batch: dict, device: torch.device) -> dict:
     return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
 
 
-def trainable_parameters(model: ForeTacVLA) -> list[torch.nn.Parameter]:
+def trainable_parameters(model: PolicyModule) -> list[torch.nn.Parameter]:
     """The parameters the optimizer updates (a LoRA run freezes the backbone)."""
     return [p for p in model.parameters() if p.requires_grad]
 
 
-def make_optimizer(model: ForeTacVLA, cfg: TrainConfig) -> torch.optim.Optimizer:
+def make_optimizer(model: PolicyModule, cfg: TrainConfig) -> torch.optim.Optimizer:
     """AdamW with weight decay on matrices only, betas (0.9, 0.95)."""
     params = trainable_parameters(model)
     decay = [p for p in params if p.dim() >= 2]
@@ -78,6 +80,32 @@ def make_optimizer(model: ForeTacVLA, cfg: TrainConfig) -> torch.optim.Optimizer
     return torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
                               {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr, betas=(0.9, 0.95),
                              fused=fused or None)
+
+
+class WeightAverage:
+    """Exponential moving average of a model's weights (Polyak averaging; diffusion_policy's EMAModel and
+    openpi's `ema_decay` do the same): after optimizer step n, w̄ ← d·w̄ + (1 − d)·w with
+    d = min(decay, (1 + n)/(10 + n)), so the average forgets its random start within the first steps.
+    Buffers are copied as they are. `model` is what validation, best.pt and rollouts use."""
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        import copy
+        self.decay = decay
+        self.model = copy.deepcopy(model).eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+
+    def rate(self, n: int) -> float:
+        """The decay d applied after optimizer step n (1-based)."""
+        return min(self.decay, (1 + n) / (10 + n))
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module, n: int) -> None:
+        avg = [p for p in self.model.parameters()]
+        cur = [p.detach() for p in model.parameters()]
+        torch._foreach_lerp_(avg, cur, 1.0 - self.rate(n))
+        for b_avg, b in zip(self.model.buffers(), model.buffers()):
+            b_avg.copy_(b)
 
 
 def step_seed(seed: int, rank: int, step: int) -> int:
@@ -137,7 +165,7 @@ class _Dist:
 
 
 @torch.no_grad()
-def validate(model: ForeTacVLA, ds: data.EpisodeDataset, cfg: Config, device: torch.device) -> dict:
+def validate(model: PolicyModule, ds: data.EpisodeDataset, cfg: Config, device: torch.device) -> dict:
     """Validation loss and forecast MAE on fixed batches (the same rows and noise every time).
 
     Always as at inference (progress 1.0: future tokens from the forecaster), so that losses before
@@ -209,7 +237,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
         dist.barrier()
 
     torch.manual_seed(tc.seed)  # parameter initialization
-    model = ForeTacVLA(cfg)
+    model = foretac.build_model(cfg)
     if tc.init and ck is None:
         loaded, fresh = model.load_init(foretac.read_checkpoint(tc.init)["model"])
         if dist.main:
@@ -219,10 +247,14 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
     trainable = trainable_parameters(model)
     gen = torch.Generator(device=device)  # flow time + noise draws, reseeded every step (step_seed)
     step, best = 0, float("inf")
+    ema = WeightAverage(model, tc.ema_decay) if tc.ema_decay > 0 else None
     if ck is not None:
-        model.load_state_dict(ck["model"])
+        model.load_state_dict(ck.get("train_model", ck["model"]))
         opt.load_state_dict(ck["optimizer"])
         step, best = ck["step"], ck["extra"].get("best_val", float("inf"))
+        if ema is not None:
+            ema.model.load_state_dict(ck["model"])
+    rollout_model = model if ema is None else ema.model  # the weights validation, best.pt and rollouts use
     ddp = torch.nn.parallel.DistributedDataParallel(model) if dist.enabled else model
     norm_state = normalizer.state_dict()
     data_seeds = sorted({int(e["seed"]) for e in meta["episodes"]})
@@ -232,7 +264,8 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
                  "sim_config": json.dumps(meta.get("sim_config")), "condition": str(meta.get("condition")),
                  "expert": meta["expert"],
                  "train_files": [str(f) for f in train_files], "val_files": [str(f) for f in val_files]}
-        foretac.save_checkpoint(path, model, cfg, norm_state, at, opt.state_dict(), extra)
+        foretac.save_checkpoint(path, rollout_model, cfg, norm_state, at, opt.state_dict(), extra,
+                                train_model=None if ema is None else model)
 
     sampler = data.BatchSampler(len(train_ds), tc.batch_size, tc.seed, dist.rank, dist.world)
     batches = sampler.iter_from(step)
@@ -267,6 +300,8 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
                                 f"'{last_path}' is kept; lower train.lr or check the data.")
             opt.step()
             step += 1
+            if ema is not None:
+                ema.update(model, step)
             samples += len(batch["instruction"]) * dist.world
             dt = time.perf_counter() - t_start
             last_metrics = {**metrics, "grad_norm": float(gnorm), "lr": lr_at(step - 1, tc), "data_s": t_data}
@@ -278,7 +313,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
                 bar.set_postfix(loss=f"{metrics['loss']:.3f}", act=f"{metrics['action_loss']:.3f}",
                                 fc=f"{metrics['forecast_loss']:.4f}", sps=f"{samples / dt:.0f}")
             if val_ds is not None and (step % tc.val_every == 0 or step == end):
-                val = {k: dist.mean(v) for k, v in validate(model, val_ds, cfg, device).items()}
+                val = {k: dist.mean(v) for k, v in validate(rollout_model, val_ds, cfg, device).items()}
                 if dist.main:
                     append_jsonl(log_path, {"step": step, **{k: round(v, 6) for k, v in val.items()}})
                     if val["val_loss"] < best:

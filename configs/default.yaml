@@ -32,6 +32,7 @@ train:
   lr: 3.0e-4
   warmup_steps: 200
   grad_clip: 1.0
+  ema_decay: 0.999
   seed: 0
 eval:
   replan: 10

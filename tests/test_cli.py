@@ -87,8 +87,8 @@ def test_user_errors_exit_2_with_one_sentence(dataset, trained, tmp_path, capsys
         (["eval", "--ckpt", ckpt, "--condition", "foggy"], "foggy"),
         (["eval", "--ckpt", ckpt, "--seed", "1000", "--tasks", "peg", "--out", str(tmp_path / "o")], "--seed"),
         (["collect", "--tasks", "juggle", "--episodes", "1", "--out", str(tmp_path / "o")], "juggle"),
-        (["bench", "--variants", "foretac,gpt", "--out", str(tmp_path / "o")], "gpt"),
-        (["bench", "--conditions", "normal,foggy", "--out", str(tmp_path / "o")], "foggy"),
+        (["bench", "--preset", "quick", "--variants", "foretac,gpt", "--out", str(tmp_path / "o")], "gpt"),
+        (["bench", "--preset", "quick", "--train-seeds", "0", "--out", str(tmp_path / "o")], "--train-seeds"),
         (["experts", "--modes", "oracle,psychic"], "psychic"),
         (["experts", "--sim-set", "pose_sclae=0"], "pose_sclae"),
         (["collect", "--tasks", "peg", "--episodes", "1", "--expert", "psychic", "--out", str(tmp_path / "o")], "psychic"),
@@ -132,15 +132,12 @@ def test_user_errors_exit_2_with_one_sentence(dataset, trained, tmp_path, capsys
          "--workers"),
         (["collect", "--tasks", "peg", "--episodes", "1", "--seed", "1000", "--out", str(tmp_path / "o")], "--seed"),
         (["collect", "--tasks", "peg", "--episodes", "1000000000", "--out", str(tmp_path / "o")], "too many"),
-        (["bench", "--data", str(dataset), "--config", str(SMOKE), "--trials", "0", "--out", str(tmp_path / "o")],
-         "--trials"),
-        (["bench", "--data", str(dataset), "--config", str(SMOKE), "--steps", "0", "--out", str(tmp_path / "o")],
+        (["bench", "--preset", "quick", "--data", str(dataset), "--set", "train.steps=0", "--out", str(tmp_path / "o")],
          "steps 0"),
-        (["bench", "--data", str(dataset), "--config", str(SMOKE), "--set", "model.width=0", "--out", str(tmp_path / "o")],
+        (["bench", "--preset", "quick", "--data", str(dataset), "--set", "model.width=0", "--out", str(tmp_path / "o")],
          "width 0"),
-        (["bench", "--data", str(tmp_path / "missing"), "--config", str(SMOKE), "--out", str(tmp_path / "o")],
-         "does not exist"),
-        (["bench", "--data", str(dataset), "--out", str(tmp_path / "o")], "image_size=32"),  # 64x64 config, 32x32 data
+        (["bench", "--preset", "quick", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "o")], "--data"),
+        (["bench", "--preset", "paper", "--data", str(dataset), "--out", str(tmp_path / "o")], "image_size=32"),  # 64 vs 32
         (["experts", "--trials", "1", "--seed", "-1"], "--seed"),
         (["experts", "--trials", "1", "--out", "/proc/foretac_experts.json"], "/proc/foretac_experts.json"),
         (["speed", "--config", str(SMOKE), "--out", "/proc/foretac_speed.json"], "/proc/foretac_speed.json"),
@@ -154,6 +151,62 @@ def test_user_errors_exit_2_with_one_sentence(dataset, trained, tmp_path, capsys
     with pytest.raises(SystemExit) as exit_:  # argparse's own usage errors end with status 2 as well
         cli.main(["train", "--data", str(dataset)])
     assert exit_.value.code == 2 and "--out" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_bench_quick_preset_end_to_end_writes_every_report_file_and_resumes(tmp_path, capsys):
+    """`bench --preset quick` through the CLI: collect, experts, the base vla, every variant (the headline
+    pair with two seeds), evaluation, the report; a second call reuses everything; other settings are refused."""
+    out = tmp_path / "bench"
+    assert cli.main(["bench", "--preset", "quick", "--out", str(out), "--no-progress"]) == 0
+    capsys.readouterr()
+    rep = json.loads((out / "bench.json").read_text())
+    from common import VARIANTS
+    assert set(rep["runs"]) == {f"{v}/seed{k}" for v in VARIANTS for k in ((0, 1) if v in ("foretac", "vla") else (0,))}
+    assert rep["protocol"] == "paper" and rep["base_vla"]["train"]["step"] == 4
+    lora = rep["runs"]["foretac/seed0"]["config"]
+    assert lora["model"]["lora_rank"] == 4 and lora["train"]["init"].endswith("base_vla/last.pt")
+    assert rep["runs"]["act/seed0"]["config"]["train"]["init"] is None  # ACT trains from scratch
+    assert set(rep["runs"]["gate/seed0"]["eval"]) == {"normal", "low_light", "clutter"}
+    assert set(rep["runs"]["foretac/seed1"]["eval"]) == {"normal"}
+    for name in ("table1.md", "table2.md", "robustness.md", "failures.md"):
+        text = (out / name).read_text()
+        assert text.startswith("# ") and "| peg | chip | cap | wipe |" in text, name
+    t1 = (out / "table1.md").read_text()
+    assert "(20/20)" in t1 and "`act`" in t1 and "scripted `tactile` teacher" in t1  # paper beside ours, experts
+    assert "`concat`" in (out / "table2.md").read_text() and "`act`" not in (out / "table2.md").read_text()
+    fm = json.loads((out / "forecast_mae.json").read_text())
+    assert fm["paper_heldout_mae"] == 6.48e-3 and "foretac/seed0" in fm["runs"] and fm["figure"]["episode"]
+    for png in ("robustness.png", "forecast.png"):
+        assert (out / png).read_bytes()[:4] == b"\x89PNG"
+    stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*.pt")}
+    episodes = {p: p.read_text() for p in out.rglob("episodes.jsonl")}
+    assert cli.main(["bench", "--preset", "quick", "--out", str(out), "--no-progress"]) == 0  # resume: nothing redone
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*.pt")} == stamps
+    assert {p: p.read_text() for p in out.rglob("episodes.jsonl")} == episodes
+    capsys.readouterr()
+    assert cli.main(["bench", "--preset", "quick", "--out", str(out), "--set", "train.lr=1e-3", "--no-progress"]) == 2
+    assert "other settings" in capsys.readouterr().err
+
+
+def test_export_keeps_what_a_rollout_needs_and_drops_the_rest(trained, tmp_path, capsys):
+    import foretac
+    import torch
+
+    run, _ = trained
+    out = tmp_path / "ship" / "foretac.pt"
+    out.parent.mkdir()
+    assert cli.main(["export", "--ckpt", str(run / "last.pt"), "--out", str(out)]) == 0
+    assert "exported foretac (step 6)" in capsys.readouterr().out
+    src, ck = foretac.read_checkpoint(run / "last.pt"), foretac.read_checkpoint(out)
+    assert ck["optimizer"] is None and "train_model" not in ck and "train_files" not in ck["extra"]
+    assert ck["extra"]["data_seeds"] == src["extra"]["data_seeds"] and ck["config"] == src["config"]
+    assert all(torch.equal(ck["model"][k], v) for k, v in src["model"].items())
+    assert out.stat().st_size < (run / "last.pt").stat().st_size
+    model, cfg, _ = foretac.load_checkpoint(out)
+    assert cfg.model.variant == "foretac"
+    assert cli.main(["export", "--ckpt", str(run / "last.pt"), "--out", str(tmp_path / "raw.pt"), "--raw"]) == 2
+    assert "without train.ema_decay" in capsys.readouterr().err and not (tmp_path / "raw.pt").exists()
 
 
 def test_corrupted_episode_is_named(dataset, tmp_path, capsys):

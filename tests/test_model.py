@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 import torch
 
+import act
 import config
 import foretac
 from common import VARIANTS, UserError
@@ -41,8 +42,8 @@ def make_cfg(variant: str = "foretac", *overrides: str) -> Config:
     return load_config(SMOKE, [f"model.variant={variant}", *overrides])
 
 
-def make_model(variant: str = "foretac", *overrides: str, seed: int = 0) -> foretac.ForeTacVLA:
-    return seeded(seed, lambda: foretac.ForeTacVLA(make_cfg(variant, *overrides)))
+def make_model(variant: str = "foretac", *overrides: str, seed: int = 0) -> foretac.PolicyModule:
+    return seeded(seed, lambda: foretac.build_model(make_cfg(variant, *overrides)))
 
 
 def make_batch(cfg: ModelConfig, B: int = 3, seed: int = 0) -> dict:
@@ -94,7 +95,7 @@ def test_tactile_input_reaches_actions_only_for_tactile_variants(variant):
     a0 = sample(model, batch)
     other = dict(batch, tactile=torch.rand(batch["tactile"].shape, generator=gen(1)))
     a1 = sample(model, other)
-    if variant == "vla":
+    if not model.cfg.uses_tactile:  # vla, act
         assert torch.equal(a0, a1)
     else:
         assert (a0 - a1).abs().max() > 1e-4
@@ -593,3 +594,51 @@ def test_state_within_one_bin_reaches_the_prefix_only_with_a_linear_state_encodi
     assert torch.allclose(z, z2) == (encoding == "bins")
     z3, _ = bb(images, ["lift the chip"], s + 0.5)  # another bin: every encoding sees it
     assert not torch.allclose(z, z3)
+
+
+# ---------------------------------------------------------------------------------------------
+# ACT (act.py)
+# ---------------------------------------------------------------------------------------------
+def test_act_kl_is_zero_at_the_prior_and_matches_the_closed_form():
+    zero = torch.zeros(4, 3)
+    assert act.kl_to_standard_normal(zero, zero).item() == 0.0
+    # one dim off: KL(N(1, 1) || N(0, 1)) = 1/2; KL(N(0, e) || N(0, 1)) = (e - 1 - 1)/2 per dim
+    mu = torch.tensor([[1.0, 0.0, 0.0]])
+    assert act.kl_to_standard_normal(mu, torch.zeros(1, 3)).item() == pytest.approx(0.5)
+    logvar = torch.tensor([[1.0, 0.0, 0.0]])
+    assert act.kl_to_standard_normal(torch.zeros(1, 3), logvar).item() == pytest.approx((math.e - 2) / 2)
+
+
+def test_act_ignores_padded_steps_and_samples_at_the_prior_mean():
+    model = make_model("act", "model.act_kl_weight=0.5").train()
+    cfg = model.cfg
+    batch = make_batch(cfg)
+    mask = torch.ones(3, cfg.horizon, dtype=torch.bool)
+    mask[:, cfg.horizon // 2:] = False
+    batch["actions_mask"] = mask
+    # the loss is L1 + beta·KL, and what lies past the episode end enters neither the L1 nor the posterior
+    loss, m = loss_with(model, batch, 0.5)
+    assert loss.item() == pytest.approx(m["action_loss"] + 0.5 * m["kl"], rel=1e-5) and m["kl"] > 0
+    changed = batch["actions"].clone()
+    changed[:, cfg.horizon // 2:] += 100.0
+    assert loss_with(model, dict(batch, actions=changed), 0.5)[0].item() == pytest.approx(loss.item(), rel=1e-6)
+    changed = batch["actions"].clone()
+    changed[:, 0] += 1.0
+    assert loss_with(model, dict(batch, actions=changed), 0.5)[0].item() != pytest.approx(loss.item(), rel=1e-4)
+    # rollout: z = 0, so the chunk is deterministic and is the decoder's output at the prior's mean
+    model.eval()
+    a = model.sample_actions(batch, generator=gen(0))
+    assert torch.equal(a, model.sample_actions(batch, generator=gen(1)))
+    with torch.no_grad():
+        assert torch.allclose(a, model.decode(batch, torch.zeros(3, cfg.act_latent)))
+        assert not torch.allclose(a, model.decode(batch, torch.ones(3, cfg.act_latent)), atol=1e-4)
+
+
+def test_act_rolls_out_as_published_unless_overridden():
+    assert (make_cfg("act").eval.replan, make_cfg("act").eval.ensemble) == (1, 0.01)
+    assert make_cfg("act", "eval.replan=3").eval.replan == 3
+    assert (make_cfg("foretac").eval.replan, make_cfg("foretac").eval.ensemble) == (4, 0.0)  # smoke.yaml's own
+    with pytest.raises(ValueError, match="LoRA"):
+        ModelConfig(variant="act", lora_rank=4)
+    with pytest.raises(ValueError, match="act_kl_weight"):
+        ModelConfig(act_kl_weight=float("nan"))

@@ -92,6 +92,58 @@ def test_resume_gives_the_same_weights(dataset, tmp_path):
     assert not all(torch.equal(wa[k], wc[k]) for k in wa)
 
 
+def test_weight_average_matches_a_naive_loop():
+    torch.manual_seed(0)
+    net = torch.nn.Linear(3, 2)
+    avg = train.WeightAverage(net, decay=0.9)
+    naive = [p.detach().clone() for p in net.parameters()]
+    for n in range(1, 30):
+        with torch.no_grad():
+            for p in net.parameters():
+                p.add_(torch.randn_like(p))
+        avg.update(net, n)
+        d = min(0.9, (1 + n) / (10 + n))
+        naive = [d * a + (1 - d) * p.detach() for a, p in zip(naive, net.parameters())]
+    assert avg.rate(1) == pytest.approx(2 / 11) and avg.rate(1000) == 0.9
+    for a, p, q in zip(naive, avg.model.parameters(), net.parameters()):
+        assert torch.allclose(a, p, atol=1e-6) and not torch.allclose(p, q, atol=1e-3)
+        assert not p.requires_grad
+
+
+def test_weight_average_is_what_rollouts_load_and_resumes_exactly(dataset, tmp_path):
+    cfg = smoke_cfg("train.steps=16", "train.ckpt_every=4", "train.val_every=8", "train.ema_decay=0.9")
+    train.train(dataset, tmp_path / "a", cfg, progress=False)
+    train.train(dataset, tmp_path / "b", cfg, stop_at=8, progress=False)
+    train.train(dataset, tmp_path / "b", cfg, resume=True, progress=False)
+    a, b = foretac.read_checkpoint(tmp_path / "a" / "last.pt"), foretac.read_checkpoint(tmp_path / "b" / "last.pt")
+    for key in ("model", "train_model"):
+        assert all(torch.equal(a[key][k], b[key][k]) for k in a[key])
+    # the rollout weights are the average, not the raw ones, and the same config without it has no raw copy
+    assert not all(torch.equal(a["model"][k], a["train_model"][k]) for k in a["model"])
+    model, _, _ = foretac.load_checkpoint(tmp_path / "a" / "last.pt")
+    assert all(torch.equal(v, a["model"][k]) for k, v in model.state_dict().items())
+    foretac.export_checkpoint(tmp_path / "a" / "last.pt", tmp_path / "raw.pt", raw=True)  # the raw weights, to compare
+    raw = foretac.read_checkpoint(tmp_path / "raw.pt")
+    assert all(torch.equal(raw["model"][k], a["train_model"][k]) for k in a["model"]) and "train_model" not in raw
+    train.train(dataset, tmp_path / "c", smoke_cfg("train.steps=4"), progress=False)
+    assert "train_model" not in foretac.read_checkpoint(tmp_path / "c" / "last.pt")
+    with pytest.raises(ValueError, match="ema_decay"):
+        TrainConfig(ema_decay=1.0)
+
+
+def test_act_trains_and_rolls_out_through_the_same_doors(dataset, tmp_path):
+    """`--variant act` goes through train, the checkpoint and the Policy like every other variant,
+    and its checkpoint brings ACT's rollout (a query every step, temporal ensembling 0.01) with it."""
+    train.train(dataset, tmp_path / "act", smoke_cfg("model.variant=act", "train.steps=4"), progress=False)
+    model, cfg, _ = foretac.load_checkpoint(tmp_path / "act" / "last.pt")
+    assert type(model).__name__ == "ACT" and cfg.model.variant == "act"
+    policy = evaluate.Policy.from_checkpoint(tmp_path / "act" / "last.pt", torch.device("cpu"))
+    assert (policy.replan, policy.ensemble) == (1, 0.01)
+    obs = _obs() | {"images": np.zeros((2, 3, 32, 32), np.uint8), "instruction": "insert the peg into the hole"}
+    actions = [policy.act(obs) for _ in range(3)]
+    assert all(a.shape == (7,) and np.isfinite(a).all() for a in actions) and len(policy.chunks) == 3
+
+
 def test_resume_refuses_a_different_config(dataset, tmp_path):
     train.train(dataset, tmp_path / "r", smoke_cfg("train.steps=4"), progress=False)
     with pytest.raises(UserError, match="model.variant"):
@@ -253,6 +305,23 @@ def test_ddp_two_cpu_processes(tmp_path):
 # ---------------------------------------------------------------------------------------------
 # rollout helpers
 # ---------------------------------------------------------------------------------------------
+def test_bench_aggregates_seeds_by_mean_spread_and_pooled_interval():
+    import bench
+
+    def result(k: list[int]) -> dict:
+        tasks = {t: {"successes": n, "trials": 20} for t, n in zip(("peg", "chip", "cap", "wipe"), k)}
+        return {"tasks": tasks, "average": {"successes": sum(k), "trials": 80}}
+
+    a = bench.aggregate([result([20, 10, 0, 10]), result([10, 10, 10, 10])])
+    assert a["seeds"] == 2 and a["tasks"]["peg"]["successes"] == [20, 10]
+    assert a["tasks"]["peg"]["mean"] == pytest.approx(0.75) and a["tasks"]["peg"]["spread"] == [0.5, 1.0]
+    assert a["average"]["mean"] == pytest.approx((40 / 80 + 40 / 80) / 2)
+    assert a["tasks"]["cap"]["ci95_pooled"] == [round(x, 4) for x in evaluate.wilson(10, 40)]
+    preset = bench.PRESETS["paper"]
+    assert bench.seeds_for("foretac", 1, preset) == [0, 1, 2] and bench.seeds_for("film", 1, preset) == [0]
+    assert bench.seeds_for("vla", 5, preset) == [0, 1, 2, 3, 4]
+
+
 def test_wilson_interval_known_values():
     lo, hi = evaluate.wilson(19, 20)
     assert lo == pytest.approx(0.7639, abs=1e-3) and hi == pytest.approx(0.9911, abs=1e-3)
@@ -344,18 +413,6 @@ def test_policy_and_evaluate_resume(dataset, tmp_path):
     assert table[7] == "foretac (normal): failures: peg 2 unknown; chip 2 unknown"
 
 
-def test_bench_trains_evaluates_and_reuses_finished_runs(dataset, tmp_path):
-    out = tmp_path / "bench"
-    kw = dict(overrides=["train.steps=3"], tasks=["peg"], trials=1, make_env=lambda task: _LineEnv(), progress=False)
-    rep = pipeline.bench(dataset, out, ["foretac", "vla"], SMOKE, **kw)
-    assert set(rep["runs"]) == {"foretac", "vla"} and (out / "bench.png").stat().st_size > 1000
-    assert json.loads((out / "bench.json").read_text())["runs"]["vla"]["eval"]["normal"]["average"]["trials"] == 1
-    stamp = (out / "vla" / "last.pt").stat().st_mtime_ns
-    rep = pipeline.bench(dataset, out, ["vla"], SMOKE, **kw)
-    assert (out / "vla" / "last.pt").stat().st_mtime_ns == stamp  # finished run reused, not retrained
-    assert set(rep["runs"]) == {"foretac", "vla"}  # earlier variants stay in the report
-
-
 def test_eval_seeds_never_overlap_collection_seeds(dataset, tmp_path):
     top_collect = collect.attempt_seed(999, "wipe", collect.ATTEMPTS_PER_TASK - 1)
     assert evaluate.eval_seed(EvalConfig().seed, 0, 0) > top_collect
@@ -407,6 +464,31 @@ def test_demo_runs_every_stage_with_its_sim_settings(tmp_path):
     assert json.loads(ck["extra"]["sim_config"])["pose_scale"] == pipeline.DEMO["sim"]["pose_scale"]
 
 
+@pytest.mark.slow
+def test_shipped_checkpoint_loads_with_its_config_and_drives_the_cell(tmp_path):
+    """checkpoints/foretac.pt, which `cli.py demo` evaluates: self-contained (config, statistics, the data's
+    seeds and simulator settings), and a short rollout in the simulator gives finite in-range actions."""
+    import sim
+
+    assert pipeline.SHIPPED.is_file(), "checkpoints/foretac.pt is part of the repository"
+    assert pipeline.SHIPPED.stat().st_size < 20 * 2 ** 20
+    model, cfg, ck = foretac.load_checkpoint(pipeline.SHIPPED)
+    assert cfg.model.variant == "foretac" and cfg.model.image_size == 64 and ck["optimizer"] is None
+    assert json.loads(ck["extra"]["sim_config"])["pose_scale"] == 0.0 and ck["extra"]["expert"] == "tactile"
+    policy = evaluate.Policy.from_loaded(model, cfg, ck, torch.device("cpu"))
+    env = sim.Env("peg", image_size=64, config=sim.config_from(json.loads(ck["extra"]["sim_config"])))
+    try:
+        obs, _ = env.reset(seed=evaluate.eval_seed(cfg.eval.seed, 0, 0))
+        policy.reset(0)
+        for _ in range(25):
+            a = policy.act(obs)
+            assert a.shape == (7,) and np.isfinite(a).all() and -0.1 <= a[6] <= 1.1
+            obs, *_ = env.step(a)
+    finally:
+        env.close()
+    assert len(policy.forecasts) == 3  # queried at steps 0, 10, 20
+
+
 class ChunkModel(torch.nn.Module):
     """Stands in for ForeTacVLA in Policy: query q returns the chunk a[h, :] = 100 q + h (no forecaster)."""
 
@@ -444,6 +526,43 @@ def test_temporal_ensembling_matches_a_naive_weighted_mean(replan, m):
         preds = np.array([100.0 * (t0 // replan) + (t - t0) for t0 in starts])
         w = np.exp(-m * np.arange(len(preds)))
         assert got[t] == pytest.approx((w * preds).sum() / w.sum(), abs=1e-4)
+
+
+def test_temporal_ensembling_by_hand_with_acts_weights():
+    """Three chunks alive at t = 2 (replan 1), predicting 2, 101 and 200 for it: weights 1, e^-0.01, e^-0.02."""
+    policy = evaluate.Policy(ChunkModel(6), _identity_normalizer(), 1, torch.device("cpu"), ensemble=0.01)
+    got = [policy.act(_obs())[0] for _ in range(3)]
+    w = [1.0, 0.990049834, 0.980198673]
+    assert got[2] == pytest.approx((2 * w[0] + 101 * w[1] + 200 * w[2]) / sum(w), abs=1e-6)
+
+
+def test_gif_shows_large_views_pads_forecasts_and_the_outcome_at_the_end(tmp_path):
+    from PIL import Image
+
+    T = 120
+    frames = [(np.full((2, 3, 32, 32), 40 * (t % 5), np.uint8), np.full((2, 7, 4), t / T, np.float32)) for t in range(T)]
+    tactile = np.stack([f[1] for f in frames])  # [T, F, 7, 4]
+    forecasts = [(t0, np.ones((4, 2, 7, 4), np.float32)) for t0 in range(0, T, 10)]
+    path = tmp_path / "ep.gif"
+    evaluate.write_gif(path, frames, title="peg · foretac", outcome="failed: peg jammed in the hole",
+                       forecasts=forecasts, tactile=tactile, offsets=(5, 10, 15, 20))
+    gif = Image.open(path)
+    assert gif.n_frames == 41  # every 3rd step, and the last one
+    assert gif.width >= 2 * evaluate.GIF_VIEW and gif.height >= evaluate.GIF_VIEW
+
+    def red_caption(i: int) -> int:  # the failure is written in red in the caption's right half
+        gif.seek(i)
+        cap = np.asarray(gif.convert("RGB"))[:26, gif.width // 2:].astype(int)
+        return int(((cap[..., 0] > 200) & (cap[..., 1] < 120)).sum())
+
+    assert red_caption(0) == 0 and red_caption(gif.n_frames - 1) > 20  # shown over the last second
+    # the measured pads use the fixed colour scale: an empty pad is dark, a full one bright
+    gif.seek(0)
+    first = np.asarray(gif.convert("RGB")).astype(int)
+    gif.seek(gif.n_frames - 1)
+    last = np.asarray(gif.convert("RGB")).astype(int)
+    x0, y0 = 2 * (evaluate.GIF_VIEW + 8) + 5, 26 + 16 + 5
+    assert last[y0, x0].sum() > first[y0, x0].sum() + 150
 
 
 def test_without_ensembling_the_newest_chunk_runs_open_loop():
@@ -497,13 +616,15 @@ def test_heldout_action_errors_are_raw_units_of_the_executed_steps(dataset, tmp_
         return torch.from_numpy(norm.normalize_actions(raw).astype(np.float32))
 
     monkeypatch.setattr(model, "sample_actions", lambda batch, generator=None: batch["actions"].float())
-    exact = evaluate.heldout_action_errors(model, norm, files, torch.device("cpu"), steps=3)
+    ds = evaluate.heldout_dataset(model, norm, files)
+    exact = evaluate.heldout_action_errors(model, ds, torch.device("cpu"), steps=3)
     assert set(exact) == {ep.split("_")[0] for ep in map(lambda f: Path(f).name, files)}
     assert all(np.allclose(e["rmse"], 0, atol=1e-5) and e["actions"] > 0 for e in exact.values())
     monkeypatch.setattr(model, "sample_actions", fake)
-    off = evaluate.heldout_action_errors(model, norm, files, torch.device("cpu"), steps=3)
+    off = evaluate.heldout_action_errors(model, ds, torch.device("cpu"), steps=3)
     for e in off.values():  # the clip at 1.5 can only shorten the shift of an outlier
         assert np.allclose(e["median_abs"][:6], 0, atol=1e-5) and abs(e["median_abs"][6] - 0.01) < 1e-4
-    six = evaluate.heldout_action_errors(model, norm, files, torch.device("cpu"), steps=6)
+    six = evaluate.heldout_action_errors(model, ds, torch.device("cpu"), steps=6)
+    ds.close()
     for t, e in six.items():  # half of the executed steps are off: the RMS is 1/sqrt(2) of the one above
         assert abs(e["rmse"][6] - off[t]["rmse"][6] / np.sqrt(2)) < 1e-3

@@ -93,7 +93,36 @@ def test_clutter_adds_objects():
         env.reset(seed=2)
         counts[cond] = pb.getNumBodies(physicsClientId=env.cid)
         env.close()
-    assert 3 <= counts["clutter"] - counts["normal"] <= 6
+    assert 4 <= counts["clutter"] - counts["normal"] <= 7
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_clutter_is_in_the_workspace_but_never_touches_a_task_object(task):
+    """Over 40 seeds: every distractor is at least 1 cm from every task object and the robot, yet the
+    nearest lies within 15 cm of a task object (in the workspace, not at the table's edge)."""
+    env = sim.Env(task, condition="clutter", render=False)
+    nearest = []
+    try:
+        for seed in range(40):
+            env.reset(seed=seed)
+            others = [b for b in range(pb.getNumBodies(physicsClientId=env.cid))
+                      if pb.getBodyUniqueId(b, physicsClientId=env.cid) not in env.clutter]
+            task_bodies = [b for b in others if b not in (env.robot, 0)]  # body 0 is the table
+            assert 4 <= len(env.clutter) <= 7
+            gaps = []
+            for c in env.clutter:
+                for b in others:
+                    if b == 0:
+                        continue
+                    close = pb.getClosestPoints(c, b, 0.01, physicsClientId=env.cid)
+                    assert not close, f"seed {seed}: distractor {c} within 1 cm of body {b}"
+                gaps.append(min(np.linalg.norm(np.array(pb.getBasePositionAndOrientation(c, physicsClientId=env.cid)[0][:2])
+                                               - np.array(pb.getBasePositionAndOrientation(b, physicsClientId=env.cid)[0][:2]))
+                                for b in task_bodies))
+            nearest.append(min(gaps))
+    finally:
+        env.close()
+    assert np.median(nearest) < 0.15
 
 
 # -- tactile pads -----------------------------------------------------------------------------
