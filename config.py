@@ -205,10 +205,10 @@ class TrainConfig:
     weight_decay: float = 0.01
     warmup_steps: int = 200  # capped at steps // 10 so that short runs are not all warmup
     grad_clip: float = 1.0
-    ema_decay: float = 0.0  # > 0 keeps an exponential moving average of the weights (Polyak averaging, as
-    #   diffusion_policy and openpi do), used for validation, best.pt and every rollout; the raw weights
-    #   stay in the checkpoint for --resume. The decay warms up as min(ema_decay, (1 + n)/(10 + n)).
-    #   configs/default.yaml sets 0.999 (results/: 50.0 % against 32.5 % for the same run's raw weights)
+    ema_decay: float = 0.999  # > 0 keeps an exponential moving average of the weights (Polyak averaging,
+    #   as diffusion_policy and openpi do), used for validation, best.pt and every rollout; the raw weights
+    #   stay in the checkpoint for --resume; 0 turns it off. The decay warms up as
+    #   min(ema_decay, (1 + n)/(10 + n)). results/: 50.0 % against 32.5 % for the same run's raw weights
     seed: int = 0
     val_fraction: float = 0.1  # episodes held out for validation loss and forecast MAE
     log_every: int = 20

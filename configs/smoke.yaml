@@ -21,6 +21,7 @@ train:
   steps: 20
   batch_size: 4
   warmup_steps: 2
+  ema_decay: 0.0  # a few steps: the raw weights, so that tests see what each step changed
   log_every: 5
   val_every: 10
   ckpt_every: 10
