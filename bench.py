@@ -143,16 +143,13 @@ def evaluate_or_reuse(last: Path, trials: int, out: Path, condition: str, device
     """`evaluate.evaluate` (which resumes per episode), skipped when its results.json is complete for this
     checkpoint. -> (the results, whether they were reused)."""
     res_path = out / "results.json"
+    step = int(foretac.read_checkpoint(last)["step"])
     res = _read_json(res_path)
-    if res is not None:
-        if res.get("ckpt") == str(last) and res["average"]["trials"] == trials * len(TASKS) and \
-                res.get("ckpt_step") == foretac.read_checkpoint(last)["step"]:
-            return res, True
-    res = evaluate.evaluate(last, TASKS, trials, out, condition=condition, device=device, progress=progress,
-                            sim_overrides=dict(preset.eval_sim) or None)
-    res["ckpt_step"] = int(foretac.read_checkpoint(last)["step"])
-    atomic_write_text(res_path, json.dumps(res, indent=2))
-    return res, False
+    if res is not None and res.get("ckpt") == str(last) and res.get("ckpt_step") == step and \
+            res["average"]["trials"] == trials * len(TASKS):
+        return res, True
+    return evaluate.evaluate(last, TASKS, trials, out, condition=condition, device=device, progress=progress,
+                             sim_overrides=dict(preset.eval_sim) or None), False
 
 
 def run_experts(preset: Preset, conditions: Sequence[str], progress: bool) -> dict:

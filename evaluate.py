@@ -405,6 +405,7 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
                 env.close()
     bar.close()
     results = summarize(rows, tasks, cfg.model.variant, condition, str(ckpt))
+    results["ckpt_step"] = int(ck["step"])
     ds = heldout_dataset(policy.model, policy.normalizer, ck["extra"].get("val_files", []))
     if ds is not None:  # opened once for both measurements
         try:

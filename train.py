@@ -94,6 +94,8 @@ class WeightAverage:
         self.model = copy.deepcopy(model).eval()
         for p in self.model.parameters():
             p.requires_grad_(False)
+        self._avg = list(self.model.parameters())  # listed once: update() runs every training step
+        self._avg_buffers = list(self.model.buffers())
 
     def rate(self, n: int) -> float:
         """The decay d applied after optimizer step n (1-based)."""
@@ -101,10 +103,8 @@ class WeightAverage:
 
     @torch.no_grad()
     def update(self, model: torch.nn.Module, n: int) -> None:
-        avg = [p for p in self.model.parameters()]
-        cur = [p.detach() for p in model.parameters()]
-        torch._foreach_lerp_(avg, cur, 1.0 - self.rate(n))
-        for b_avg, b in zip(self.model.buffers(), model.buffers()):
+        torch._foreach_lerp_(self._avg, [p.detach() for p in model.parameters()], 1.0 - self.rate(n))
+        for b_avg, b in zip(self._avg_buffers, model.buffers()):
             b_avg.copy_(b)
 
 
