@@ -119,6 +119,10 @@ class ModelConfig:
     delta_gripper: bool = False  # with delta_actions, the gripper command too, relative to the measured
     #   closure (the same unit): a held grip is then its squeeze, 1 N per pad per 0.024, which the
     #   normalization spreads over ~2-3x more of [-1, 1] than the absolute command's 0..1
+    action_frame: Literal["joint", "tcp"] = "joint"  # with delta_actions, what the six arm dims of a chunk
+    #   are: joint targets relative to the joints at t ("joint"), or the TCP pose relative to the TCP at t
+    #   ("tcp": translation in the base frame, rotation vector in the tool frame, `data.to_tcp_delta`),
+    #   which the rollout turns into joint targets by inverse kinematics (`data.from_tcp_delta`)
     action_norm: Literal["dim", "step"] = "dim"  # quantile statistics of the delta chunks per action dim
     #   over all H steps ("dim", π0.5), or per chunk step and dim ("step"): a delta one step ahead is ~20x
     #   smaller than one 20 steps ahead, so with "dim" the executed first steps use a small part of [-1, 1]
@@ -174,6 +178,10 @@ class ModelConfig:
             bad.append("variant 'act' trains from scratch; LoRA (lora_rank > 0) applies to the VLA family only")
         if self.delta_gripper and not self.delta_actions:
             bad.append("delta_gripper needs delta_actions (set model.delta_actions=true)")
+        if self.action_frame not in ("joint", "tcp"):
+            bad.append(f"action_frame {self.action_frame!r} must be 'joint' or 'tcp'")
+        elif self.action_frame == "tcp" and not self.delta_actions:
+            bad.append("action_frame 'tcp' predicts the TCP relative to its pose at t: it needs delta_actions=true")
         if self.action_norm == "step" and not self.delta_actions:
             bad.append("action_norm 'step' needs delta_actions: absolute targets look alike at every chunk step")
         if bad:
@@ -301,14 +309,13 @@ def load_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -
     """
     d = load_yaml(path) if path is not None else {}
     model_section = d.get("model") if isinstance(d.get("model"), dict) else {}
+    parsed = [(ov, *parse_override(ov)) for ov in overrides]  # (text, keys, value), each parsed once
     variant = model_section.get("variant", ModelConfig.variant)
-    for ov in overrides:
-        keys, value = parse_override(ov)
+    for _, keys, value in parsed:
         if keys == ["model", "variant"]:
             variant = value
-    overrides = [*VARIANT_OVERRIDES.get(str(variant), ()), *overrides]
-    for ov in overrides:
-        keys, value = parse_override(ov)
+    own = [(ov, *parse_override(ov)) for ov in VARIANT_OVERRIDES.get(str(variant), ())]
+    for ov, keys, value in [*own, *parsed]:
         node = d
         for k in keys[:-1]:
             node = node.setdefault(k, {})

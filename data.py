@@ -14,7 +14,9 @@ Design choices:
   one vectorized index per array (`EpisodeDataset.get_batch`).
 - Normalization follows pi0.5: quantiles q01/q99 per dimension map to [-1, 1]; see `Normalizer`.
 - Delta actions (openpi): the first `JOINTS` action dims of a chunk may be taken relative to the
-  joints at t; `to_delta` / `from_delta` are the one place that converts.
+  joints at t (`to_delta` / `from_delta`), or replaced by the TCP pose relative to the TCP at t
+  (`to_tcp_delta` / `from_tcp_delta`, `ModelConfig.action_frame`); `chunk_to_model` /
+  `chunk_from_model` are the one place that chooses.
 - torch is imported only by the functions that build tensors, so processes that only record
   demonstrations (collect.py's workers) stay small.
 """
@@ -34,6 +36,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+import kinematics
 from common import JOINTS, UserError, atomic_path, atomic_write_text
 
 FORMAT_VERSION = 4  # of the episode files and meta.json; files of any other version are refused
@@ -384,10 +387,70 @@ def from_delta(chunk: Any, state: Any, dims: int) -> Any:
     return out
 
 
+def to_tcp_delta(chunk: np.ndarray, state: np.ndarray, gripper: bool = False) -> np.ndarray:
+    """Joint-target chunks [..., H, A] -> the same chunks in the TCP frame of the state at t [..., S]:
+
+        dims 0-2   p(a_{t+k}) − p(s_t)             TCP translation, m, base frame
+        dims 3-5   log(R(s_t)ᵀ · R(a_{t+k}))        tool rotation as a rotation vector, rad, tool frame
+        dim  6     the gripper command (minus the measured closure at t with `gripper`)
+
+    A pure turn of the tool about its axis (the cap) is then one dim, (0, 0, 0, 0, 0, ±θ), and a
+    straight pull-up another, where in joint space both are coordinated moves of several joints.
+    numpy only (the forward kinematics is `kinematics.tcp_pose`); the dtype of `chunk` is kept.
+    """
+    chunk = np.asarray(chunk)
+    p_a, R_a = kinematics.tcp_pose(chunk[..., :JOINTS])  # [..., H, 3], [..., H, 3, 3]
+    p_s, R_s = kinematics.tcp_pose(np.asarray(state)[..., :JOINTS])  # [..., 3], [..., 3, 3]
+    out = chunk.astype(np.float64)  # a copy: [..., H, A]
+    out[..., :3] = p_a - p_s[..., None, :]
+    out[..., 3:JOINTS] = kinematics.rotvec(np.swapaxes(R_s, -1, -2)[..., None, :, :] @ R_a)
+    if gripper:
+        out[..., JOINTS] -= np.asarray(state)[..., None, JOINTS]
+    return out.astype(chunk.dtype)
+
+
+def from_tcp_delta(chunk: np.ndarray, state: np.ndarray, gripper: bool = False, steps: int | None = None) -> np.ndarray:
+    """Inverse of `to_tcp_delta` for one chunk [H, A] and the state at t [S]: joint targets [steps, A].
+
+    Each step's TCP pose goes through `kinematics.ur_ik`, seeded by the previous step's solution (the
+    first by the measured joints), so the joints follow the nearest branch, as the scripted teacher's
+    do. `steps` (default H) converts only the first steps, those a rollout will execute.
+    """
+    chunk, state = np.asarray(chunk, np.float64), np.asarray(state, np.float64)
+    n = len(chunk) if steps is None else min(int(steps), len(chunk))
+    p_s, R_s = kinematics.tcp_pose(state[:JOINTS])  # [3], [3, 3]
+    R = R_s @ kinematics.rotmat(chunk[:n, 3:JOINTS])  # [n, 3, 3]
+    out = chunk[:n].copy()  # [n, A]
+    q = state[:JOINTS]
+    for k in range(n):
+        q = kinematics.ur_ik(p_s + chunk[k, :3], R[k], q)
+        out[k, :JOINTS] = q
+    if gripper:
+        out[:, JOINTS] += state[JOINTS]
+    return out
+
+
+def chunk_to_model(chunk: np.ndarray, state: np.ndarray, delta_dims: int, frame: str = "joint") -> np.ndarray:
+    """Raw chunks [..., H, A] (joint targets, gripper) -> what the model predicts, before normalization:
+    unchanged, `to_delta` (frame "joint", delta_dims > 0) or `to_tcp_delta` (frame "tcp")."""
+    if frame == "tcp":
+        return to_tcp_delta(chunk, state, gripper=delta_dims > JOINTS)
+    return to_delta(chunk, state, delta_dims) if delta_dims else chunk
+
+
+def chunk_from_model(chunk: np.ndarray, state: np.ndarray, delta_dims: int, frame: str = "joint",
+                     steps: int | None = None) -> np.ndarray:
+    """Inverse of `chunk_to_model` for one chunk [H, A] and the state at t [S] -> joint targets
+    [steps or H, A]. The joint frame converts every step whatever `steps` is (it costs nothing)."""
+    if frame == "tcp":
+        return from_tcp_delta(chunk, state, gripper=delta_dims > JOINTS, steps=steps)
+    return from_delta(chunk, state, delta_dims) if delta_dims else chunk
+
+
 def delta_chunk_stats(files: Sequence[str | os.PathLike], horizon: int, delta_dims: int, per_step: bool = False,
-                      **kw: Any) -> Normalizer:
+                      frame: str = "joint", **kw: Any) -> Normalizer:
     """Normalizer for delta actions: state statistics as usual, action statistics over every chunk
-    a_{t..t+H-1} with the first `delta_dims` dims taken relative to the state at t (`to_delta`):
+    a_{t..t+H-1} as the model predicts it (`chunk_to_model`: relative to the state at t):
     per action dim over all H steps [A], or with `per_step` per chunk step and dim [H, A]."""
     eps = [load_episode(f, keys=("state", "actions")) for f in files]
     if not eps:
@@ -396,7 +459,7 @@ def delta_chunk_stats(files: Sequence[str | os.PathLike], horizon: int, delta_di
     for e in eps:
         T = len(e["state"])
         _, _, act, _ = window_indices(T, np.arange(T), 1, (0,), horizon)  # act [T, H]
-        a = to_delta(e["actions"][act], e["state"], delta_dims)  # [T, H, A]
+        a = chunk_to_model(e["actions"][act], e["state"], delta_dims, frame)  # [T, H, A]
         chunks.append(a if per_step else a.reshape(-1, a.shape[-1]))  # [T, H, A] or [T * H, A]
     return Normalizer.fit(np.concatenate([e["state"] for e in eps]), np.concatenate(chunks), **kw)
 
@@ -558,12 +621,17 @@ class EpisodeDataset:
 
     def __init__(self, files: Sequence[str | os.PathLike], normalizer: Normalizer, horizon: int = 20,
                  history: int = 10, offsets: Sequence[int] = (5, 10, 15, 20), cache_dir: str | os.PathLike | None = None,
-                 delta_dims: int = 0):
+                 delta_dims: int = 0, action_frame: str = "joint"):
         """`delta_dims` > 0: the first `delta_dims` action dims of every chunk are made relative to the
-        state at t (openpi's delta actions for joints, `to_delta`) before normalization; `normalizer`
-        must then hold statistics of such chunks (`delta_chunk_stats`)."""
+        state at t (openpi's delta actions for joints, `to_delta`) before normalization; with
+        `action_frame` "tcp" the joints become the TCP pose relative to the TCP at t (`to_tcp_delta`).
+        `normalizer` must then hold statistics of such chunks (`delta_chunk_stats`)."""
         self._fd, self._fd_pid = None, None  # image cache file, opened lazily by each process
-        self.delta_dims = int(delta_dims)
+        if action_frame not in ("joint", "tcp"):
+            raise ValueError(f"action_frame {action_frame!r} must be 'joint' or 'tcp'")
+        if action_frame == "tcp" and not delta_dims:
+            raise ValueError("action_frame 'tcp' predicts poses relative to the TCP at t: it needs delta_dims > 0")
+        self.delta_dims, self.action_frame = int(delta_dims), action_frame
         files = [Path(f) for f in files]
         if not files:
             raise UserError("the dataset has no episode files; collect demonstrations first.")
@@ -664,7 +732,8 @@ class EpisodeDataset:
         """Normalized action chunks [B, H, A] for global action rows [B, H] of samples at rows [B]."""
         if not self.delta_dims:
             return self.actions[act_rows]
-        a = to_delta(self._raw_actions[act_rows], self._raw_state[rows], self.delta_dims)  # [B, H, A]
+        a = chunk_to_model(self._raw_actions[act_rows], self._raw_state[rows], self.delta_dims,
+                           self.action_frame)  # [B, H, A]
         return self.normalizer.normalize_actions(a).astype(np.float32)
 
     def close(self) -> None:

@@ -108,9 +108,10 @@ class Policy:
                 a, future = self.model.sample_with_forecast(self._batch(obs), generator=self.gen)  # [1, H, A], [1, O, F, 7, 4]
             if future is not None:
                 self.forecasts.append((self.t, future[0].cpu().numpy()))
-            chunk = self.normalizer.unnormalize_actions(a[0].cpu().numpy())  # [H, A] raw
-            if self.model.cfg.delta_dims:  # joint (and gripper) targets were predicted relative to the state
-                chunk = data.from_delta(chunk, np.asarray(obs["state"], np.float32), self.model.cfg.delta_dims)
+            chunk = self.normalizer.unnormalize_actions(a[0].cpu().numpy())  # [H, A] as the model predicts
+            c = self.model.cfg  # relative to the state (joints or TCP) -> joint targets; IK only for executed steps
+            chunk = data.chunk_from_model(chunk, np.asarray(obs["state"], np.float64), c.delta_dims, c.action_frame,
+                                          steps=None if self.ensemble > 0 else self.replan)
             self.chunks.append((self.t, chunk))
         while self.t - self.chunks[0][0] >= len(self.chunks[0][1]):  # chunks that end before t
             self.chunks.popleft()
@@ -187,7 +188,8 @@ def heldout_action_errors(model: PolicyModule, ds: data.EpisodeDataset, device: 
                           batch_size: int = 64, max_windows: int = 1024, seed: int = 0) -> dict:
     """Where the policy loses precision: per task, the RMS error of each action dim over the first
     `steps` actions of a sampled chunk (what a rollout executes) against the demonstration's, on
-    held-out episodes, in raw units (joints rad, gripper command). A teacher's choice the policy
+    held-out episodes, in the model's raw units (joints rad, or with `action_frame` tcp the TCP's
+    translation in m and rotation in rad; the gripper command). A teacher's choice the policy
     cannot tell apart (a DART detour, a multimodal move) counts as error too, so this bounds the
     policy's imprecision from above; the median is the typical error, the RMS weighs the rare large
     ones (a grasp closed a few steps early). `ds` as in `heldout_forecast_mae`; its normalizer
@@ -417,6 +419,7 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
             results["forecast_mae_heldout"] = heldout
         if errors is not None:
             results["action_error_heldout"] = errors
+            results["action_frame"] = cfg.model.action_frame  # the units of those errors
     atomic_write_text(out / "results.json", json.dumps(results, indent=2))
     return results
 
@@ -469,8 +472,10 @@ def results_table(results: Sequence[dict]) -> str:
                 notes.append(f"{r['variant']} ({r['condition']}): forecast MAE on {what}: {f['mean']:.2e} (+5/+10/+15/+20: "
                              + ", ".join(f"{x:.2e}" for x in f["per_horizon"]) + f"; {n} {unit})")
         if "action_error_heldout" in r:
-            notes.append(f"{r['variant']}: held-out action error of the executed steps, median |error| (joints 1-6 "
-                         f"in mrad | gripper in % of its command range): " + "; ".join(
+            arm = ("TCP x, y, z in mm, rotation x, y, z in mrad" if r.get("action_frame") == "tcp"
+                   else "joints 1-6 in mrad")
+            notes.append(f"{r['variant']}: held-out action error of the executed steps, median |error| ({arm} "
+                         f"| gripper in % of its command range): " + "; ".join(
                              f"{t} " + " ".join(f"{1e3 * x:.2f}" for x in e["median_abs"][:-1])
                              + f" | {100 * e['median_abs'][-1]:.2f}%" for t, e in r["action_error_heldout"].items()))
         fails = "; ".join(f"{t} " + ", ".join(f"{n} {why}" for why, n in r["failures"][t].items())

@@ -7,6 +7,8 @@
   (`robot_drivers.ArmConfig.dh_*`) differ from the nominal ones by fractions of a millimetre.
 - `ur_ik` is local damped least squares: the scripted controllers move in small steps, so the seed is
   always close. Deterministic, no randomness.
+- `tcp_pose` is the batched forward kinematics (any leading axes), `rotvec` / `rotmat` the rotation
+  log and exp maps: what the policy's TCP-frame action option (`data.to_tcp_delta`) is made of.
 
 Imports nothing of the project, pybullet or torch: `sim.py` and `robot.py` both build on it.
 """
@@ -44,6 +46,56 @@ def tcp_position(q: Iterable[float], a: Iterable[float], d: Iterable[float], alp
                  tcp_offset: float) -> np.ndarray:
     """TCP position [3] (m, base frame): `tcp_offset` along tool0's z axis."""
     return (dh_frames(q, a, d, alpha)[-1] @ np.array([0.0, 0.0, tcp_offset, 1.0]))[:3]
+
+
+def tcp_pose(q: np.ndarray, a: Iterable[float] = UR_A, d: Iterable[float] = UR_D,
+             alpha: Iterable[float] = UR_ALPHA, tcp_offset: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Batched forward kinematics: joint angles q [..., 6] -> TCP position [..., 3] (m) and tool
+    rotation [..., 3, 3], base frame; the same chain as `dh_frames`, vectorized over the leading axes."""
+    q = np.asarray(q, dtype=np.float64)
+    T = np.broadcast_to(np.eye(4), (*q.shape[:-1], 4, 4))
+    for i, (ai, di, al) in enumerate(zip(a, d, alpha)):
+        ct, st = np.cos(q[..., i]), np.sin(q[..., i])
+        ca, sa = math.cos(al), math.sin(al)
+        z, o = np.zeros_like(ct), np.ones_like(ct)
+        A = np.stack([np.stack([ct, -st * ca, st * sa, ai * ct], -1),
+                      np.stack([st, ct * ca, -ct * sa, ai * st], -1),
+                      np.stack([z, z + sa, z + ca, z + di], -1),
+                      np.stack([z, z, z, o], -1)], -2)  # [..., 4, 4]
+        T = T @ A
+    R = T[..., :3, :3]
+    off = TCP_OFFSET if tcp_offset is None else tcp_offset
+    return T[..., :3, 3] + off * R[..., :, 2], R
+
+
+def rotvec(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices [..., 3, 3] -> rotation vectors [..., 3] (axis · angle, angle in [0, π])."""
+    R = np.asarray(R, dtype=np.float64)
+    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
+    theta = np.arccos(cos)  # [...]
+    w = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1) / 2
+    sin = np.sin(theta)
+    small = sin < 1e-6
+    scale = np.where(small, 1.0, theta / np.where(small, 1.0, sin))  # θ / sin θ, -> 1 as θ -> 0
+    v = w * scale[..., None]
+    near_pi = small & (cos < 0)  # θ ≈ π: sin θ vanishes, read the axis off the diagonal instead
+    if near_pi.any():  # θ ≈ π: sin θ vanishes and R ≈ 2 k kᵀ - I, so the axis is a column of (R + I) / 2
+        B = (R[near_pi] + np.eye(3)) / 2  # ≈ k kᵀ
+        i = np.argmax(np.diagonal(B, axis1=-2, axis2=-1), axis=-1)  # the axis' largest component
+        col = B[np.arange(len(B)), :, i]  # k · k_i
+        v[near_pi] = col / np.linalg.norm(col, axis=-1, keepdims=True) * theta[near_pi][:, None]
+    return v
+
+
+def rotmat(v: np.ndarray) -> np.ndarray:
+    """Rotation vectors [..., 3] -> rotation matrices [..., 3, 3] (Rodrigues' formula)."""
+    v = np.asarray(v, dtype=np.float64)
+    theta = np.linalg.norm(v, axis=-1)[..., None, None]  # [..., 1, 1]
+    k = v / np.where(theta[..., 0] > 1e-12, theta[..., 0], 1.0)
+    K = np.zeros((*v.shape[:-1], 3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -k[..., 2], k[..., 1], -k[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = k[..., 2], -k[..., 1], k[..., 0]
+    return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * (K @ K)
 
 
 def down_rotation(yaw: float) -> np.ndarray:

@@ -39,14 +39,17 @@ from foretac import PolicyModule
 def make_dataset(files: Sequence[str | os.PathLike], model_cfg: ModelConfig, normalizer: data.Normalizer | None = None,
                  cache_dir: str | os.PathLike | None = None) -> data.EpisodeDataset:
     """The dataset of `files` as `model_cfg` reads it: its horizon, tactile history and forecast offsets;
-    with `delta_actions` the first `model_cfg.delta_dims` action dims of every chunk relative to the state.
-    Without `normalizer`, the statistics of `files` themselves (of such chunks with delta actions)."""
-    delta_dims = model_cfg.delta_dims
+    with `delta_actions` the first `model_cfg.delta_dims` action dims of every chunk relative to the state
+    (in `model_cfg.action_frame`). Without `normalizer`, the statistics of `files` themselves (of such
+    chunks with delta actions)."""
+    delta_dims, frame = model_cfg.delta_dims, model_cfg.action_frame
     if normalizer is None:
-        normalizer = (data.delta_chunk_stats(files, model_cfg.horizon, delta_dims, model_cfg.action_norm == "step")
+        normalizer = (data.delta_chunk_stats(files, model_cfg.horizon, delta_dims, model_cfg.action_norm == "step",
+                                             frame=frame)
                       if delta_dims else data.Normalizer.from_episodes(files))
     return data.EpisodeDataset(files, normalizer, model_cfg.horizon, model_cfg.tactile_history,
-                               model_cfg.forecast_offsets, cache_dir=cache_dir, delta_dims=delta_dims)
+                               model_cfg.forecast_offsets, cache_dir=cache_dir, delta_dims=delta_dims,
+                               action_frame=frame)
 
 
 def lr_at(step: int, cfg: TrainConfig) -> float:

@@ -7,6 +7,7 @@ Run: .venv/bin/python -m pytest tests/test_data.py -q   (add -m "not slow" to sk
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 from pathlib import Path
@@ -246,6 +247,55 @@ def test_to_delta_and_from_delta_are_inverse_and_leave_their_inputs_alone():
     assert torch.equal(bt, torch.from_numpy(back)) and torch.equal(dt, torch.from_numpy(d))
     same = data.to_delta(chunk, state, 0)
     assert np.array_equal(same, chunk) and not np.shares_memory(same, chunk)
+
+
+def _teacher_chunk(q0: np.ndarray, moves: list[tuple[np.ndarray, float]]) -> np.ndarray:
+    """Joint targets [H, 7] the way the scripted teacher makes them: TCP moves by (dp, dyaw) per step,
+    each step through `ur_ik` seeded by the previous one; the gripper at 0.8."""
+    import kinematics
+
+    p, R = kinematics.tcp_pose(q0)
+    yaw = math.atan2(-R[1, 0], -R[0, 0])  # down_rotation(yaw) = [[-c, -s, 0], [-s, c, 0], [0, 0, -1]]
+    out, q = [], q0
+    for dp, dyaw in moves:
+        p, yaw = p + dp, yaw + dyaw
+        q = kinematics.ur_ik(p, kinematics.down_rotation(yaw), q, iters=100)
+        out.append(np.append(q, 0.8))
+    return np.array(out)
+
+
+def test_tcp_delta_of_a_turn_and_a_pull_up_and_back_to_joints():
+    """A turn about the tool axis and a straight pull-up, made as joint targets by IK: in the TCP frame
+    the turn is one dim (rotation about tool z) and the pull-up another (base z), and `from_tcp_delta`
+    gives the joint targets back."""
+    import kinematics
+
+    q0 = kinematics.ur_ik(np.array([0.5, 0.0, 0.12]), kinematics.down_rotation(math.pi), np.array(
+        [math.pi, -1.75, 1.75, -math.pi / 2, -math.pi / 2, 0.0]), iters=200)
+    turn = [(np.zeros(3), 0.05)] * 6  # 0.3 rad about the tool axis
+    up = [(np.array([0, 0, 0.001]), 0.0)] * 4  # 4 mm up
+    chunk = _teacher_chunk(q0, turn + up)  # [10, 7]
+    assert np.abs(chunk[5, :5] - q0[:5]).max() < 1e-6 and np.abs(chunk[9, :5] - chunk[5, :5]).max() > 1e-3  # the pull-up moves several joints
+    state = np.append(q0, 0.5).astype(np.float32)
+    d = data.to_tcp_delta(chunk, state)  # [10, 7]
+    np.testing.assert_allclose(d[:6, :5], 0, atol=1e-6)
+    np.testing.assert_allclose(d[:6, 5], -0.05 * np.arange(1, 7), atol=1e-6)  # tool z points down: -yaw
+    np.testing.assert_allclose(d[6:, 2], 0.001 * np.arange(1, 5), atol=1e-6)
+    np.testing.assert_allclose(d[6:, [0, 1, 3, 4]], 0, atol=1e-6)
+    assert np.array_equal(d[:, 6], chunk[:, 6])
+    np.testing.assert_allclose(data.to_tcp_delta(chunk, state, gripper=True)[:, 6], chunk[:, 6] - 0.5, atol=1e-7)
+    np.testing.assert_allclose(data.from_tcp_delta(d, state), chunk, atol=1e-6)
+    np.testing.assert_allclose(data.from_tcp_delta(d, state, steps=3), chunk[:3], atol=1e-6)
+    dg = data.to_tcp_delta(chunk, state, gripper=True)
+    np.testing.assert_allclose(data.from_tcp_delta(dg, state, gripper=True), chunk, atol=1e-6)
+    # batched: one chunk per state, the same numbers as one at a time
+    both = data.to_tcp_delta(np.stack([chunk, chunk[::-1]]), np.stack([state, np.append(chunk[9, :6], 0.1)]))
+    np.testing.assert_allclose(both[0], d, atol=1e-9)
+    np.testing.assert_allclose(both[1], data.to_tcp_delta(chunk[::-1], np.append(chunk[9, :6], 0.1)), atol=1e-9)
+    # chunk_to_model / chunk_from_model pick the frame
+    np.testing.assert_array_equal(data.chunk_to_model(chunk, state, 6, "tcp"), d)
+    np.testing.assert_array_equal(data.chunk_to_model(chunk, state, 6, "joint"), data.to_delta(chunk, state, 6))
+    np.testing.assert_array_equal(data.chunk_to_model(chunk, state, 0, "joint"), chunk)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -22,6 +22,7 @@ import collect
 import data
 import evaluate
 import foretac
+import kinematics
 import pipeline
 import synthetic
 import train
@@ -224,9 +225,55 @@ def test_delta_actions_round_trip_through_dataset_and_policy(dataset, tmp_path, 
     assert delta_gripper or np.isclose(a[6], 0.0, atol=1e-4)  # an absolute gripper command stays absolute
 
 
+@pytest.mark.parametrize("ensemble", [0.0, 0.01])
+def test_tcp_frame_round_trip_through_dataset_and_policy(dataset, tmp_path, monkeypatch, ensemble):
+    """action_frame=tcp: the dataset's chunks are `to_tcp_delta` of the episode's, and the policy turns
+    a predicted TCP chunk into the joint targets `from_tcp_delta` gives (only the executed steps
+    without ensembling, all H with it)."""
+    files = data.metadata_files(data.read_metadata(dataset))
+    sets = ("model.delta_actions=true", "model.action_frame=tcp", f"eval.ensemble={ensemble}")
+    cfg = smoke_cfg(*sets)
+    H = cfg.model.horizon
+    ds = train.make_dataset(files, cfg.model, cache_dir=tmp_path / "c")
+    assert ds.action_frame == "tcp" and ds.delta_dims == data.JOINTS
+    rows = np.array([0, 5, 29, 31, 60])
+    raw = ds.normalizer.unnormalize_actions(ds.get_batch(rows)["actions"].numpy())  # [B, H, A]
+    ep, t = ds.locate(rows)
+    for i, (e, tt) in enumerate(zip(ep, t)):
+        epd = data.load_episode(files[e])
+        want = data.to_tcp_delta(epd["actions"][np.minimum(np.arange(tt, tt + H), len(epd["state"]) - 1)],
+                                 epd["state"][tt])
+        assert np.allclose(raw[i], want, atol=1e-4)
+    ds.close()
+    train.train(dataset, tmp_path / "d", smoke_cfg("train.steps=2", *sets), progress=False)
+    policy = evaluate.Policy.from_checkpoint(tmp_path / "d" / "last.pt", torch.device("cpu"), replan=2)
+    q = np.array([3.0, -1.6, 1.7, -1.6, -1.5, 0.4, 0.3], np.float32)
+    pred = np.zeros((H, 7), np.float32)
+    pred[:, 2] = 0.002 * np.arange(1, H + 1)  # straight up, 2 mm a step
+    pred[:, 5] = -0.01 * np.arange(1, H + 1)  # turning about the tool axis
+    pred[:, 6] = 0.6
+    norm = torch.from_numpy(policy.normalizer.normalize_actions(pred)[None])
+    monkeypatch.setattr(policy.model, "sample_with_forecast", lambda batch, generator=None: (norm, None))
+    obs = {"images": np.zeros((2, 3, 32, 32), np.uint8), "state": q, "tactile": np.zeros((2, 7, 4), np.float32),
+           "instruction": "x"}
+    a0, a1 = policy.act(obs), policy.act(obs)
+    sent = policy.normalizer.unnormalize_actions(norm[0].numpy())  # what the model's output means, clipped
+    want = data.from_tcp_delta(sent, q.astype(np.float64))
+    np.testing.assert_allclose(a0, want[0], atol=1e-6)
+    np.testing.assert_allclose(a1, want[1], atol=1e-6)
+    assert len(policy.chunks[-1][1]) == (H if ensemble else 2)
+    p0, _ = kinematics.tcp_pose(q[:6].astype(np.float64))
+    p1, _ = kinematics.tcp_pose(a1[:6])
+    np.testing.assert_allclose(p1 - p0, sent[1, :3], atol=1e-6)  # the TCP goes where the chunk says
+
+
 def test_delta_gripper_needs_delta_actions():
     with pytest.raises(UserError, match="delta_gripper needs delta_actions"):
         smoke_cfg("model.delta_actions=false", "model.delta_gripper=true")
+    with pytest.raises(UserError, match="action_frame 'tcp' .* needs delta_actions"):
+        smoke_cfg("model.delta_actions=false", "model.action_frame=tcp")
+    with pytest.raises(UserError, match="'model.action_frame' is 'base'; allowed values are 'joint', 'tcp'"):
+        smoke_cfg("model.action_frame=base")
 
 
 def test_make_dataset_statistics_follow_the_model(dataset, tmp_path):

@@ -51,6 +51,28 @@ def test_tool0_matches_ur_dh_kinematics():
     env.close()
 
 
+def test_batched_tcp_pose_matches_dh_frames_and_rotvec_inverts_rotmat():
+    rng = np.random.default_rng(5)
+    q = rng.uniform(-math.pi, math.pi, (3, 4, 6))  # any leading axes
+    p, R = kinematics.tcp_pose(q)
+    assert p.shape == (3, 4, 3) and R.shape == (3, 4, 3, 3)
+    for i, j in np.ndindex(3, 4):
+        T = kinematics.dh_frames(q[i, j])[-1]
+        np.testing.assert_allclose(R[i, j], T[:3, :3], atol=1e-12)
+        np.testing.assert_allclose(p[i, j], T[:3, 3] + kinematics.TCP_OFFSET * T[:3, 2], atol=1e-12)
+    v = rng.normal(size=(500, 3))
+    v *= (rng.uniform(0, math.pi - 1e-3, 500) / np.linalg.norm(v, axis=1))[:, None]  # angles in [0, π)
+    np.testing.assert_allclose(kinematics.rotvec(kinematics.rotmat(v)), v, atol=1e-8)
+    # about an axis by θ: the vector is axis · θ; near and at π the axis comes from the diagonal branch
+    for axis in [(0, 0, 1), (0, 1, -1), (1, -2, 3)]:
+        k = np.array(axis, float) / np.linalg.norm(axis)
+        for theta in (0.0, 1e-9, 0.7, math.pi - 1e-7, math.pi):
+            R1 = kinematics.rotmat(k * theta)
+            np.testing.assert_allclose(kinematics.rotmat(kinematics.rotvec(R1)), R1, atol=1e-6)
+            if theta < 3:
+                np.testing.assert_allclose(kinematics.rotvec(R1), k * theta, atol=1e-9)
+
+
 def test_ik_reaches_target_pose():
     q = kinematics.ur_ik(np.array([0.5, 0.05, 0.1]), kinematics.down_rotation(0.3), sim.HOME_Q, iters=100)
     T = kinematics.dh_frames(q)[-1]
@@ -123,6 +145,26 @@ def test_clutter_is_in_the_workspace_but_never_touches_a_task_object(task):
     finally:
         env.close()
     assert np.median(nearest) < 0.15
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", TASKS)
+def test_clutter_leaves_the_task_itself_unchanged(task):
+    """The scripted experts ignore images, so clutter may change their episodes only by getting in the
+    way: on fixed poses, each of two seeds gives the same outcome, failure and length with and without it."""
+    runs = {}
+    for cond in ("normal", "clutter"):
+        env = sim.Env(task, condition=cond, render=False, config=sim.config_from({"pose_scale": 0.0}))
+        for mode in ("tactile", "nominal"):
+            expert = tasks.Expert(env, mode)
+            for seed in (1_000_000_000, 1_000_000_001):
+                expert.reset()
+                runs[cond, mode, seed] = sim.run_episode(env, expert.act, seed)
+        env.close()
+    for (cond, mode, seed), r in runs.items():
+        if cond == "clutter":
+            assert r == runs["normal", mode, seed], f"{task} {mode} seed {seed}: {runs['normal', mode, seed]} -> {r}"
+    assert any(r["success"] for r in runs.values())  # the comparison is not of two failures only
 
 
 # -- tactile pads -----------------------------------------------------------------------------
