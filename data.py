@@ -396,7 +396,9 @@ def to_tcp_delta(chunk: np.ndarray, state: np.ndarray, gripper: bool = False) ->
 
     A pure turn of the tool about its axis (the cap) is then one dim, (0, 0, 0, 0, 0, ±θ), and a
     straight pull-up another, where in joint space both are coordinated moves of several joints.
-    numpy only (the forward kinematics is `kinematics.tcp_pose`); the dtype of `chunk` is kept.
+    numpy only (the forward kinematics is `kinematics.tcp_pose`, the nominal DH chain: on a real arm
+    the poses are relative, so its calibration's sub-millimetre offsets mostly cancel); the dtype of
+    `chunk` is kept.
     """
     chunk = np.asarray(chunk)
     p_a, R_a = kinematics.tcp_pose(chunk[..., :JOINTS])  # [..., H, 3], [..., H, 3, 3]
