@@ -76,7 +76,7 @@ class Policy:
 
     def reset(self, seed: int | None = None) -> None:
         self.history: deque = deque(maxlen=self.model.cfg.tactile_history)
-        self.chunks: deque = deque()  # (step of the query, chunk [H, A] in raw units), oldest first
+        self.chunks: deque = deque()  # (step of the query, joint-target chunk [H or replan, A]), oldest first
         self.forecasts: list[tuple[int, np.ndarray]] = []  # (step, T̂ [O, F, 7, 4])
         self.t = 0
         self.episode_seed = self.seed if seed is None else seed

@@ -69,21 +69,26 @@ def tcp_pose(q: np.ndarray, a: Iterable[float] = UR_A, d: Iterable[float] = UR_D
 
 
 def rotvec(R: np.ndarray) -> np.ndarray:
-    """Rotation matrices [..., 3, 3] -> rotation vectors [..., 3] (axis · angle, angle in [0, π])."""
+    """Rotation matrices [..., 3, 3] -> rotation vectors [..., 3] (axis · angle, angle in [0, π]).
+
+    R = cos θ I + sin θ [k]× + (1 − cos θ) k kᵀ: its antisymmetric part is w = sin θ · k, so
+    θ = atan2(|w|, cos θ) is accurate at every angle and v = w θ / |w|. Near π, where w vanishes, the
+    axis comes from the symmetric part instead, (R + Rᵀ)/2 − cos θ I = (1 − cos θ) k kᵀ, signed like w.
+    """
     R = np.asarray(R, dtype=np.float64)
-    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
-    theta = np.arccos(cos)  # [...]
+    cos = (np.trace(R, axis1=-2, axis2=-1) - 1) / 2  # [...]
     w = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1) / 2
-    sin = np.sin(theta)
-    small = sin < 1e-6
-    scale = np.where(small, 1.0, theta / np.where(small, 1.0, sin))  # θ / sin θ, -> 1 as θ -> 0
-    v = w * scale[..., None]
-    near_pi = small & (cos < 0)  # θ ≈ π: sin θ vanishes, read the axis off the diagonal instead
-    if near_pi.any():  # θ ≈ π: sin θ vanishes and R ≈ 2 k kᵀ - I, so the axis is a column of (R + I) / 2
-        B = (R[near_pi] + np.eye(3)) / 2  # ≈ k kᵀ
-        i = np.argmax(np.diagonal(B, axis1=-2, axis2=-1), axis=-1)  # the axis' largest component
-        col = B[np.arange(len(B)), :, i]  # k · k_i
-        v[near_pi] = col / np.linalg.norm(col, axis=-1, keepdims=True) * theta[near_pi][:, None]
+    sin = np.linalg.norm(w, axis=-1)  # [...]
+    theta = np.arctan2(sin, cos)
+    v = w * np.where(sin > 0, theta / np.where(sin > 0, sin, 1.0), 1.0)[..., None]  # θ/sin θ -> 1 as θ -> 0
+    near_pi = (sin < 1e-3) & (cos < 0)
+    if near_pi.any():
+        S = (R[near_pi] + np.swapaxes(R[near_pi], -1, -2)) / 2 - cos[near_pi][:, None, None] * np.eye(3)  # ∝ k kᵀ
+        i = np.argmax(np.diagonal(S, axis1=-2, axis2=-1), axis=-1)  # the axis' largest component
+        k = S[np.arange(len(S)), :, i]  # k · k_i (1 − cos θ)
+        k /= np.linalg.norm(k, axis=-1, keepdims=True)
+        k *= np.where((k * w[near_pi]).sum(-1) < 0, -1.0, 1.0)[:, None]  # the sign of w, where w is not zero
+        v[near_pi] = k * theta[near_pi][:, None]
     return v
 
 

@@ -262,6 +262,8 @@ def test_tcp_frame_round_trip_through_dataset_and_policy(dataset, tmp_path, monk
     np.testing.assert_allclose(a0, want[0], atol=1e-6)
     np.testing.assert_allclose(a1, want[1], atol=1e-6)
     assert len(policy.chunks[-1][1]) == (H if ensemble else 2)
+    policy.act(obs)  # step 2: a new query; without ensembling the short chunk of step 0 is gone
+    assert [t0 for t0, _ in policy.chunks] == ([0, 2] if ensemble else [2])
     p0, _ = kinematics.tcp_pose(q[:6].astype(np.float64))
     p1, _ = kinematics.tcp_pose(a1[:6])
     np.testing.assert_allclose(p1 - p0, sent[1, :3], atol=1e-6)  # the TCP goes where the chunk says

@@ -61,16 +61,17 @@ def test_batched_tcp_pose_matches_dh_frames_and_rotvec_inverts_rotmat():
         np.testing.assert_allclose(R[i, j], T[:3, :3], atol=1e-12)
         np.testing.assert_allclose(p[i, j], T[:3, 3] + kinematics.TCP_OFFSET * T[:3, 2], atol=1e-12)
     v = rng.normal(size=(500, 3))
-    v *= (rng.uniform(0, math.pi - 1e-3, 500) / np.linalg.norm(v, axis=1))[:, None]  # angles in [0, π)
+    v *= (rng.uniform(0, math.pi, 500) / np.linalg.norm(v, axis=1))[:, None]  # angles in [0, π)
     np.testing.assert_allclose(kinematics.rotvec(kinematics.rotmat(v)), v, atol=1e-8)
-    # about an axis by θ: the vector is axis · θ; near and at π the axis comes from the diagonal branch
-    for axis in [(0, 0, 1), (0, 1, -1), (1, -2, 3)]:
+    # about an axis by θ: the vector is axis · θ, also just below π where the axis comes from R's
+    # symmetric part (with w's sign); at π itself ±axis · π are the same rotation
+    for axis in [(0, 0, 1), (0, 1, -1), (1, -2, 3), (-1, 2, -3), (-3, 0.5, 0)]:
         k = np.array(axis, float) / np.linalg.norm(axis)
-        for theta in (0.0, 1e-9, 0.7, math.pi - 1e-7, math.pi):
-            R1 = kinematics.rotmat(k * theta)
-            np.testing.assert_allclose(kinematics.rotmat(kinematics.rotvec(R1)), R1, atol=1e-6)
-            if theta < 3:
-                np.testing.assert_allclose(kinematics.rotvec(R1), k * theta, atol=1e-9)
+        for theta in (0.0, 1e-9, 0.7, math.pi - 1e-3, math.pi - 2e-6, math.pi - 1e-7):
+            np.testing.assert_allclose(kinematics.rotvec(kinematics.rotmat(k * theta)), k * theta, atol=1e-8)
+        R1 = kinematics.rotmat(k * math.pi)
+        np.testing.assert_allclose(kinematics.rotmat(kinematics.rotvec(R1)), R1, atol=1e-9)
+        np.testing.assert_allclose(np.abs(kinematics.rotvec(R1)), np.abs(k) * math.pi, atol=1e-8)
 
 
 def test_ik_reaches_target_pose():
@@ -151,7 +152,8 @@ def test_clutter_is_in_the_workspace_but_never_touches_a_task_object(task):
 @pytest.mark.parametrize("task", TASKS)
 def test_clutter_leaves_the_task_itself_unchanged(task):
     """The scripted experts ignore images, so clutter may change their episodes only by getting in the
-    way: on fixed poses, each of two seeds gives the same outcome, failure and length with and without it."""
+    way: on fixed poses, each of two seeds gives the same outcome, failure and length with and without it.
+    (Clutter draws from the env's generator, which only tactile noise shares; its default is 0.)"""
     runs = {}
     for cond in ("normal", "clutter"):
         env = sim.Env(task, condition=cond, render=False, config=sim.config_from({"pose_scale": 0.0}))
