@@ -44,8 +44,8 @@ def dh_frames(q: Iterable[float], a: Iterable[float] = UR_A, d: Iterable[float] 
 
 def tcp_position(q: Iterable[float], a: Iterable[float], d: Iterable[float], alpha: Iterable[float],
                  tcp_offset: float) -> np.ndarray:
-    """TCP position [3] (m, base frame): `tcp_offset` along tool0's z axis."""
-    return (dh_frames(q, a, d, alpha)[-1] @ np.array([0.0, 0.0, tcp_offset, 1.0]))[:3]
+    """TCP position [3] (m, base frame): `tcp_offset` along tool0's z axis (`tcp_pose`'s position)."""
+    return tcp_pose(np.asarray(q, dtype=np.float64), a, d, alpha, tcp_offset)[0]
 
 
 def tcp_pose(q: np.ndarray, a: Iterable[float] = UR_A, d: Iterable[float] = UR_D,
