@@ -262,6 +262,13 @@ class VLBackbone(nn.Module):
             z = blk(z, mask)
         return self.norm(z), mask  # z_VL [B, L, D], mask [B, L]
 
+    def instruction_embedding(self, instruction: Sequence[str], device: torch.device) -> torch.Tensor:
+        """The instruction's mean word embedding [B, D], before any attention: a task code that no
+        image or state changes (what `expert_conditioning: time+instruction` gives the action expert)."""
+        ids, mask = self.tokenizer(instruction, device)  # [B, Lt], [B, Lt]
+        w = mask.float()[..., None]  # [B, Lt, 1]
+        return (self.text_emb(ids) * w).sum(1) / w.sum(1).clamp(min=1.0)  # [B, D]
+
 
 # =============================================================================================
 # Tactile encoder (Sec. III-A)
@@ -432,6 +439,12 @@ class ActionExpert(nn.Module):
         self.action_in = nn.Linear(cfg.action_dim, E)
         self.pos = nn.Parameter(0.02 * torch.randn(1, cfg.horizon, E))
         self.time_mlp = nn.Sequential(nn.Linear(E, E), nn.SiLU(), nn.Linear(E, E))
+        # time+instruction: the modulations also read the instruction (DiT's class-label conditioning), so
+        # every norm of the expert can switch with the task; zero-initialized, it starts as time-only.
+        self.task_in = nn.Linear(cfg.width, E) if cfg.expert_conditioning == "time+instruction" else None
+        if self.task_in is not None:
+            nn.init.zeros_(self.task_in.weight)
+            nn.init.zeros_(self.task_in.bias)
         self.blocks = nn.ModuleList(ExpertBlock(cfg) for _ in range(cfg.expert_layers))
         self.norm = nn.RMSNorm(E)
         self.action_out = nn.Linear(E, cfg.action_dim)
@@ -440,21 +453,28 @@ class ActionExpert(nn.Module):
         """Keys/values of the prefix for every block: computed once, reused at every integration step."""
         return [blk.cross_attn.project_kv(prefix) for blk in self.blocks]
 
-    def modulations(self, t: torch.Tensor) -> list[torch.Tensor]:
-        """Flow times t [B] -> each block's AdaRMSNorm modulations [B, 1, 9E] (sinusoidal embedding + MLP).
+    def modulations(self, t: torch.Tensor, task: torch.Tensor | None = None) -> list[torch.Tensor]:
+        """Flow times t [N] (and with `task_in` the instruction embeddings task [N, D]) -> each block's
+        AdaRMSNorm modulations [N, 1, 9E] (sinusoidal embedding + MLP).
 
-        `sample_actions` passes its `flow_steps` integration times instead of a batch's: [flow_steps, 1, 9E].
+        `sample_actions` passes its `flow_steps` integration times instead of a batch's: N = flow_steps,
+        or flow_steps · B with the instruction (step-major).
         """
         E = self.pos.shape[-1]
         freqs = torch.exp(-math.log(10_000.0) * torch.arange(E // 2, device=t.device) / (E // 2))  # [E/2]
-        ang = t[:, None] * 1000.0 * freqs  # [B, E/2]
-        cond = self.time_mlp(torch.cat([ang.sin(), ang.cos()], dim=-1))  # [B, E]
-        return [blk.mod(F.silu(cond))[:, None] for blk in self.blocks]  # expert_layers × [B, 1, 9E]
+        ang = t[:, None] * 1000.0 * freqs  # [N, E/2]
+        cond = self.time_mlp(torch.cat([ang.sin(), ang.cos()], dim=-1))  # [N, E]
+        if self.task_in is not None:
+            if task is None:
+                raise ValueError("expert_conditioning 'time+instruction' needs the instruction embedding (task)")
+            cond = cond + self.task_in(task)  # [N, E]
+        return [blk.mod(F.silu(cond))[:, None] for blk in self.blocks]  # expert_layers × [N, 1, 9E]
 
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, kv: list, prefix_mask: torch.Tensor,
-                mods: list[torch.Tensor] | None = None) -> torch.Tensor:
-        """x_t [B, H, A], t [B] -> velocity [B, H, A]; `mods` = `modulations(t)` when precomputed."""
-        mods = self.modulations(t) if mods is None else mods
+                mods: list[torch.Tensor] | None = None, task: torch.Tensor | None = None) -> torch.Tensor:
+        """x_t [B, H, A], t [B], task [B, D] or None -> velocity [B, H, A]; `mods` = `modulations(t, task)`
+        when precomputed."""
+        mods = self.modulations(t, task) if mods is None else mods
         x = self.action_in(x_t) + self.pos  # [B, H, E]
         for blk, blk_kv, mod in zip(self.blocks, kv, mods):
             x = blk(x, mod, blk_kv, prefix_mask)
@@ -586,6 +606,12 @@ class ForeTacVLA(PolicyModule):
         prefix = torch.cat([z_vl_r, z_future], 1)  # Eq. (2): [B, L + O, D]
         return prefix, torch.cat([vl_mask, torch.ones(B, O, dtype=torch.bool, device=prefix.device)], 1), delta
 
+    def _task(self, obs: dict, device: torch.device) -> torch.Tensor | None:
+        """The action expert's instruction embedding [B, D], or None when it is conditioned on time only."""
+        if self.expert.task_in is None:
+            return None
+        return self.backbone.instruction_embedding(obs["instruction"], device)
+
     # ---- training door --------------------------------------------------------------------------
     def loss(self, batch: dict, progress: float, generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:
         """Flow-matching MSE on the action chunk (masked past the episode end) + weighted ΔT MSE.
@@ -607,7 +633,8 @@ class ForeTacVLA(PolicyModule):
             batch = {**batch, "images": random_shift(batch["images"], c.image_shift, generator)}
         prefix, prefix_mask, delta = self._prefix(batch, batch["tactile_future"] if use_gt else None)
         x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions  # [B, H, A]
-        v = self.expert(x_t, t, self.expert.prefix_kv(prefix), prefix_mask)  # [B, H, A]
+        v = self.expert(x_t, t, self.expert.prefix_kv(prefix), prefix_mask,
+                        task=self._task(batch, prefix.device))  # [B, H, A]
         err = (v - (noise - actions)).pow(2).mean(-1)  # [B, H]
         w = mask.float()
         action_loss = (err * w).sum() / w.sum().clamp(min=1.0)
@@ -640,12 +667,17 @@ class ForeTacVLA(PolicyModule):
         B = prefix.shape[0]
         x = torch.randn((B, c.horizon, c.action_dim), device=prefix.device, generator=generator)  # x_1 = ε
         dt = 1.0 / c.flow_steps
-        # The integration times are known in advance: every step's time modulations in one call.
+        # The integration times are known in advance: every step's modulations in one call.
         times = 1.0 - dt * torch.arange(c.flow_steps, device=prefix.device, dtype=prefix.dtype)  # [flow_steps]
-        mods = self.expert.modulations(times)  # expert_layers × [flow_steps, 1, 9E]
+        task = self._task(obs, prefix.device)  # [B, D] or None
+        if task is None:
+            mods, n = self.expert.modulations(times), 1  # expert_layers × [flow_steps, 1, 9E]
+        else:  # one row per (step, sample), step-major
+            mods, n = self.expert.modulations(times.repeat_interleave(B), task.repeat(c.flow_steps, 1)), B
         for i in range(c.flow_steps):
             t = times[i].expand(B)  # [B]
-            x = x - dt * self.expert(x, t, kv, prefix_mask, [m[i:i + 1] for m in mods])  # x_{t-dt} = x_t - dt·v
+            step = [m[i * n:(i + 1) * n] for m in mods]  # expert_layers × [n, 1, 9E]
+            x = x - dt * self.expert(x, t, kv, prefix_mask, step)  # x_{t-dt} = x_t - dt·v
         future = None if delta is None else obs["tactile"][:, -1:].float() + delta  # Eq. (7)
         return x, future  # [B, H, A], [B, O, F, 7, 4]
 

@@ -218,9 +218,14 @@ def test_attention_matches_naive_reference():
     assert torch.allclose(attn(x, ctx=ctx, mask=mask), ref, atol=1e-5)
 
 
-def test_cached_prefix_sampler_matches_naive_euler():
-    """sample_actions reuses the prefix keys/values; a loop that recomputes everything must agree."""
-    model = make_model("foretac").eval()
+@pytest.mark.parametrize("conditioning", ["time", "time+instruction"])
+def test_cached_prefix_sampler_matches_naive_euler(conditioning):
+    """sample_actions reuses the prefix keys/values and precomputes every step's modulations; a loop
+    that recomputes everything must agree."""
+    model = make_model("foretac", f"model.expert_conditioning={conditioning}").eval()
+    if model.expert.task_in is not None:  # away from its zero start, so the instruction matters
+        with torch.no_grad():
+            model.expert.task_in.weight.normal_(0, 0.5, generator=gen(7))
     c = model.cfg
     batch = make_batch(c)
     fast = sample(model, batch, seed=3)
@@ -229,8 +234,34 @@ def test_cached_prefix_sampler_matches_naive_euler():
         for i in range(c.flow_steps):
             prefix, pmask, _ = model._prefix(batch)
             t = torch.full((3,), 1.0 - i / c.flow_steps)
-            x = x - (1.0 / c.flow_steps) * model.expert(x, t, model.expert.prefix_kv(prefix), pmask)
+            task = model.backbone.instruction_embedding(batch["instruction"], prefix.device) if model.expert.task_in else None
+            x = x - (1.0 / c.flow_steps) * model.expert(x, t, model.expert.prefix_kv(prefix), pmask, task=task)
     assert torch.allclose(fast, x, atol=1e-5)
+
+
+def test_instruction_conditioned_expert_starts_as_time_only_and_reads_the_instruction():
+    """expert_conditioning time+instruction: zero-initialized, the expert is the time-only one with the
+    same weights; once its instruction layer is trained, the instruction alone (same prefix, time and
+    x_t) changes the velocity, and only through the modulations."""
+    plain = make_model("foretac").eval()
+    cond = make_model("foretac", "model.expert_conditioning=time+instruction").eval()
+    missing, unexpected = cond.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and sorted(missing) == ["expert.task_in.bias", "expert.task_in.weight"]
+    batch = make_batch(cond.cfg)
+    assert torch.equal(sample(cond, batch, seed=1), sample(plain, batch, seed=1))
+    with torch.no_grad():
+        cond.expert.task_in.weight.normal_(0, 0.5, generator=gen(2))
+        prefix, pmask, _ = cond._prefix(batch)
+        kv = cond.expert.prefix_kv(prefix)
+        x, t = torch.randn(3, cond.cfg.horizon, cond.cfg.action_dim, generator=gen(4)), torch.full((3,), 0.5)
+        v = cond.expert(x, t, kv, pmask, task=cond._task(batch, prefix.device))  # [3, H, A]
+        swapped = {**batch, "instruction": ["unscrew the cap"] * 3}
+        v2 = cond.expert(x, t, kv, pmask, task=cond._task(swapped, prefix.device))
+        assert torch.allclose(v[2], v2[2], atol=1e-6) and not torch.allclose(v[0], v2[0], atol=1e-3)
+        with pytest.raises(ValueError, match="needs the instruction"):
+            cond.expert(x, t, kv, pmask)
+    with pytest.raises(UserError, match="not to 'act'"):
+        make_cfg("act", "model.expert_conditioning=time+instruction")
 
 
 def test_tactile_encoder_uses_change_from_first_frame():
