@@ -231,6 +231,8 @@ class TrainConfig:
     ckpt_every: int = 500
     val_batches: int = 8
     init: str | None = None  # checkpoint to initialize from (e.g. a trained `vla`), LoRA applies on top
+    tasks: tuple[str, ...] = ()  # train on these tasks' episodes of the data folder only (all when empty):
+    #   one task alone, or two, as the diagnosis of what sharing one model costs (results/)
 
     def __post_init__(self) -> None:
         bad = []
@@ -259,6 +261,8 @@ class TrainConfig:
         for k in ("log_every", "val_every", "ckpt_every", "val_batches"):
             if getattr(self, k) < 1:
                 bad.append(f"{k} {getattr(self, k)} must be at least 1")
+        if len(set(self.tasks)) != len(self.tasks) or not all(self.tasks):
+            bad.append(f"tasks {list(self.tasks)} must name each task once (empty: every task of the data)")
         if bad:
             raise ValueError("; ".join(bad))
 

@@ -52,6 +52,20 @@ def make_dataset(files: Sequence[str | os.PathLike], model_cfg: ModelConfig, nor
                                action_frame=frame)
 
 
+def only_tasks(meta: dict, tasks: Sequence[str]) -> dict:
+    """The metadata `meta` with only the episodes of `tasks` (all of them when empty). The split is
+    stratified per task with one generator each, so a task's train/validation episodes are the same
+    with or without the others."""
+    if not tasks:
+        return meta
+    have = sorted({e["task"] for e in meta["episodes"]})
+    missing = [t for t in tasks if t not in have]
+    if missing:
+        raise UserError(f"train.tasks names '{missing[0]}', but '{meta['folder']}' holds episodes of "
+                        f"{', '.join(have)} only; choose among those or collect it.")
+    return {**meta, "episodes": [e for e in meta["episodes"] if e["task"] in tasks]}
+
+
 def lr_at(step: int, cfg: TrainConfig) -> float:
     """Linear warmup over `warmup_steps` (at most a tenth of the run, so that a short run is not all
     warmup), then cosine decay from lr to min_lr_ratio·lr at `steps`."""
@@ -208,6 +222,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
 
     meta = data.read_metadata(data_dir)
     data.check_metadata(meta, image_size=m.image_size, n_cams=m.n_cams, state_dim=m.state_dim, action_dim=m.action_dim)
+    meta = only_tasks(meta, tc.tasks)
     train_files, val_files = data.split_episodes(meta, tc.val_fraction, tc.seed)
 
     ck, normalizer = None, None  # without a checkpoint, make_dataset computes the statistics of train_files

@@ -153,6 +153,18 @@ def test_resume_refuses_a_different_config(dataset, tmp_path):
         train.train(dataset, tmp_path / "none", smoke_cfg(), resume=True, progress=False)
 
 
+def test_train_tasks_trains_on_those_tasks_with_their_usual_split(dataset, tmp_path):
+    """train.tasks: only those tasks' episodes, each task split as it is among all tasks; a resume with
+    other tasks is refused."""
+    train.train(dataset, tmp_path / "t", smoke_cfg("train.steps=2", "train.tasks=[cap, wipe]"), progress=False)
+    extra = foretac.read_checkpoint(tmp_path / "t" / "last.pt")["extra"]
+    tr_all, val_all = data.split_episodes(data.read_metadata(dataset), 0.34, 0)
+    for got, everything in ((extra["train_files"], tr_all), (extra["val_files"], val_all)):
+        assert got and got == [str(f) for f in everything if f.name.split("_")[0] in ("cap", "wipe")]
+    with pytest.raises(UserError, match="train.tasks"):
+        train.train(dataset, tmp_path / "t", smoke_cfg("train.steps=4", "train.tasks=[cap]"), resume=True, progress=False)
+
+
 def poison_loss(monkeypatch, at_call: int, poison) -> None:
     """Make the `at_call`-th call of ForeTacVLA.loss return `poison(model, loss)` instead of the loss."""
     real = foretac.ForeTacVLA.loss
