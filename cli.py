@@ -19,6 +19,7 @@ This is the only file that parses command-line arguments.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 from pathlib import Path
@@ -80,7 +81,7 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=int, default=None, help="total optimizer steps (overrides train.steps)")
     p.add_argument("--init", default=None, help="checkpoint to initialize from (overrides train.init); LoRA via model.lora_rank")
     p.add_argument("--tasks", default=None, help="comma-separated tasks of --data to train on (overrides train.tasks; "
-                                                 "default: all of them)")
+                                                 "default: all)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override, e.g. train.lr=1e-4")
     p.add_argument("--resume", action="store_true", help="continue from --out/last.pt")
     p.add_argument("--stop-at", type=int, default=None, help="stop (with a checkpoint) at this step, as an interruption would")
@@ -200,11 +201,11 @@ def cmd_train(args: argparse.Namespace) -> int:
         overrides.append(f"train.steps={args.steps}")
     if args.init:
         overrides.append(f"train.init={args.init}")
-    if args.tasks is not None:
+    if args.tasks is not None and args.tasks.strip() != "all":
         names = [t.strip() for t in args.tasks.split(",") if t.strip()]
         if not names:
             raise UserError(f"--tasks '{args.tasks}' names no task; give comma-separated tasks of --data, e.g. cap,chip.")
-        overrides.append(f"train.tasks=[{', '.join(names)}]")
+        overrides.append(f"train.tasks={json.dumps(names)}")  # JSON is YAML: every name stays a string
     if args.device:
         overrides.append(f"device={args.device}")
     if args.stop_at is not None and args.stop_at < 1:

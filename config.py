@@ -261,8 +261,11 @@ class TrainConfig:
         for k in ("log_every", "val_every", "ckpt_every", "val_batches"):
             if getattr(self, k) < 1:
                 bad.append(f"{k} {getattr(self, k)} must be at least 1")
-        if len(set(self.tasks)) != len(self.tasks) or not all(self.tasks):
+        if not all(self.tasks):
+            bad.append(f"tasks {list(self.tasks)} holds an empty name; name tasks of the data folder (empty list: all)")
+        elif len(set(self.tasks)) != len(self.tasks):
             bad.append(f"tasks {list(self.tasks)} must name each task once (empty: every task of the data)")
+        self.tasks = tuple(sorted(self.tasks))  # a set of tasks: the order changes nothing, so it is not a setting
         if bad:
             raise ValueError("; ".join(bad))
 

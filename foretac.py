@@ -441,13 +441,18 @@ class ActionExpert(nn.Module):
         self.time_mlp = nn.Sequential(nn.Linear(E, E), nn.SiLU(), nn.Linear(E, E))
         # time+instruction: the modulations also read the instruction (DiT's class-label conditioning), so
         # every norm of the expert can switch with the task; zero-initialized, it starts as time-only.
-        self.task_in = nn.Linear(cfg.width, E) if cfg.expert_conditioning == "time+instruction" else None
-        if self.task_in is not None:
-            nn.init.zeros_(self.task_in.weight)
-            nn.init.zeros_(self.task_in.bias)
+        self.task_in = self.new_task_in(cfg) if cfg.expert_conditioning == "time+instruction" else None
         self.blocks = nn.ModuleList(ExpertBlock(cfg) for _ in range(cfg.expert_layers))
         self.norm = nn.RMSNorm(E)
         self.action_out = nn.Linear(E, cfg.action_dim)
+
+    @staticmethod
+    def new_task_in(cfg: ModelConfig) -> nn.Linear:
+        """The instruction's layer into the modulations, zero-initialized: D -> E."""
+        lin = nn.Linear(cfg.width, cfg.expert_width)
+        nn.init.zeros_(lin.weight)
+        nn.init.zeros_(lin.bias)
+        return lin
 
     def prefix_kv(self, prefix: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Keys/values of the prefix for every block: computed once, reused at every integration step."""
@@ -510,6 +515,9 @@ class PolicyModule(nn.Module):
         A shape mismatch on a shared name means an incompatible config and is a UserError.
         """
         own = self.state_dict()
+        if "expert.task_in.weight" in state and "expert.task_in.weight" not in own:
+            raise UserError("the init checkpoint's action expert reads the instruction (model.expert_conditioning "
+                            "'time+instruction') and this config's does not; set the same expert_conditioning.")
         bad = reshaped_tensors(own, state)
         if bad:
             raise UserError(f"the init checkpoint does not fit this model (e.g. '{bad[0]}' has shape "
@@ -558,6 +566,8 @@ class ForeTacVLA(PolicyModule):
             # the new tactile modules train fully.
             apply_lora(self.backbone, cfg.lora_rank, cfg.lora_alpha)
             apply_lora(self.expert, cfg.lora_rank, cfg.lora_alpha)
+            if self.expert.task_in is not None:  # new like the tactile modules (a time-only base lacks it): full
+                self.expert.task_in = ActionExpert.new_task_in(cfg)
 
     # ---- the prefix (Eq. 2) -------------------------------------------------------------------
     def _check_obs(self, obs: dict) -> None:

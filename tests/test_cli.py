@@ -121,6 +121,8 @@ def test_user_errors_exit_2_with_one_sentence(dataset, trained, tmp_path, capsys
          "names no task"),
         (["train", "--data", str(dataset), "--out", str(tmp_path / "o"), "--config", str(SMOKE), "--tasks", "cap,cap"],
          "each task once"),
+        (["train", "--data", str(dataset), "--out", str(tmp_path / "o"), "--config", str(SMOKE), "--tasks", "no"],
+         "'no'"),  # a YAML word like no/on stays a task name, not a boolean
         *[(["train", "--data", str(dataset), "--out", str(tmp_path / "o"), "--config", str(SMOKE), "--set", kv], word)
           for kv, word in [("model.width=0", "width 0"), ("model.n_heads=0", "n_heads 0"),
                            ("model.patch_size=0", "patch_size 0"), ("model.expert_layers=0", "expert_layers 0"),

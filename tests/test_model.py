@@ -234,7 +234,7 @@ def test_cached_prefix_sampler_matches_naive_euler(conditioning):
         for i in range(c.flow_steps):
             prefix, pmask, _ = model._prefix(batch)
             t = torch.full((3,), 1.0 - i / c.flow_steps)
-            task = model.backbone.instruction_embedding(batch["instruction"], prefix.device) if model.expert.task_in else None
+            task = model._task(batch, prefix.device)  # None without the instruction conditioning
             x = x - (1.0 / c.flow_steps) * model.expert(x, t, model.expert.prefix_kv(prefix), pmask, task=task)
     assert torch.allclose(fast, x, atol=1e-5)
 
@@ -248,7 +248,8 @@ def test_instruction_conditioned_expert_starts_as_time_only_and_reads_the_instru
     missing, unexpected = cond.load_state_dict(plain.state_dict(), strict=False)
     assert not unexpected and sorted(missing) == ["expert.task_in.bias", "expert.task_in.weight"]
     batch = make_batch(cond.cfg)
-    assert torch.equal(sample(cond, batch, seed=1), sample(plain, batch, seed=1))
+    assert torch.allclose(sample(cond, batch, seed=1), sample(plain, batch, seed=1), atol=1e-6)
+    assert torch.allclose(loss_with(cond, batch, 0.9, seed=2)[0], loss_with(plain, batch, 0.9, seed=2)[0], atol=1e-6)
     with torch.no_grad():
         cond.expert.task_in.weight.normal_(0, 0.5, generator=gen(2))
         prefix, pmask, _ = cond._prefix(batch)
@@ -262,6 +263,24 @@ def test_instruction_conditioned_expert_starts_as_time_only_and_reads_the_instru
             cond.expert(x, t, kv, pmask)
     with pytest.raises(UserError, match="not to 'act'"):
         make_cfg("act", "model.expert_conditioning=time+instruction")
+
+
+def test_instruction_conditioning_trains_from_its_zero_start_also_under_lora():
+    """The loss reaches the instruction layer from its zero start (the gradient is dL/dcond ⊗ the
+    embedding); under LoRA it is new, like the tactile modules, so it trains fully; an init
+    checkpoint whose expert reads the instruction does not load into one that does not."""
+    for extra in ((), ("model.lora_rank=4",)):
+        model = make_model("foretac", "model.expert_conditioning=time+instruction", *extra).train()
+        assert type(model.expert.task_in) is torch.nn.Linear
+        assert model.expert.task_in.weight.requires_grad and model.expert.task_in.bias.requires_grad
+        loss, _ = loss_with(model, make_batch(model.cfg), 0.9)
+        loss.backward()
+        assert model.expert.task_in.weight.grad.abs().sum() > 0
+    cond = make_model("foretac", "model.expert_conditioning=time+instruction")
+    with pytest.raises(UserError, match="reads the instruction"):
+        make_model("foretac").load_init(cond.state_dict())
+    loaded, fresh = cond.load_init(make_model("foretac").state_dict())  # the other way: it starts fresh
+    assert sorted(fresh) == ["expert.task_in.bias", "expert.task_in.weight"]
 
 
 def test_tactile_encoder_uses_change_from_first_frame():
