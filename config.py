@@ -114,9 +114,11 @@ class ModelConfig:
     expert_width: int = 128  # E
     expert_layers: int = 2
     flow_steps: int = 10  # Euler steps at inference
-    expert_conditioning: Literal["time", "time+instruction"] = "time"  # what the expert's adaptive norms
-    #   read: the flow time (π0.5), or also the instruction's mean word embedding (DiT's class label), so
-    #   that every layer of the expert can switch with the task instead of only through cross-attention
+    expert_conditioning: Literal["time", "time+instruction"] = "time+instruction"  # what the expert's
+    #   adaptive norms read: the flow time ("time", π0.5's, and what a checkpoint without the key gets), or
+    #   also the instruction's mean word embedding (DiT's class label), so that every layer of the expert
+    #   can switch with the task instead of only through cross-attention (results/: cap 0/20 -> 14/20).
+    #   `act` has no flow expert and ignores it
     delta_actions: bool = True  # predict joint targets relative to the current joints (openpi's delta
     #   actions; the gripper stays absolute). The paper does not say.
     delta_gripper: bool = False  # with delta_actions, the gripper command too, relative to the measured
@@ -187,8 +189,6 @@ class ModelConfig:
             bad.append("action_frame 'tcp' predicts the TCP relative to its pose at t: it needs delta_actions=true")
         if self.expert_conditioning not in ("time", "time+instruction"):
             bad.append(f"expert_conditioning {self.expert_conditioning!r} must be 'time' or 'time+instruction'")
-        elif self.expert_conditioning != "time" and self.variant == "act":
-            bad.append("expert_conditioning applies to the flow-matching expert of the VLA family, not to 'act'")
         if self.action_norm == "step" and not self.delta_actions:
             bad.append("action_norm 'step' needs delta_actions: absolute targets look alike at every chunk step")
         if bad:

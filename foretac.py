@@ -810,8 +810,13 @@ def reshaped_tensors(own: dict[str, torch.Tensor], other: dict[str, torch.Tensor
 
 
 def checkpoint_config(ck: dict) -> Config:
-    """The Config a checkpoint (a `read_checkpoint` dict) was trained with."""
-    return from_dict(Config, ck["config"])
+    """The Config a checkpoint (a `read_checkpoint` dict) was trained with. A key added to the config
+    after the checkpoint was written takes the value that reproduces the code it was trained with."""
+    cfg = ck["config"]
+    model = cfg.get("model") if isinstance(cfg, dict) else None
+    if isinstance(model, dict) and "expert_conditioning" not in model:  # before the key: a time-only expert
+        cfg = {**cfg, "model": {**model, "expert_conditioning": "time"}}
+    return from_dict(Config, cfg)
 
 
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[PolicyModule, Config, dict]:

@@ -243,7 +243,7 @@ def test_instruction_conditioned_expert_starts_as_time_only_and_reads_the_instru
     """expert_conditioning time+instruction: zero-initialized, the expert is the time-only one with the
     same weights; once its instruction layer is trained, the instruction alone (same prefix, time and
     x_t) changes the velocity, and only through the modulations."""
-    plain = make_model("foretac").eval()
+    plain = make_model("foretac", "model.expert_conditioning=time").eval()
     cond = make_model("foretac", "model.expert_conditioning=time+instruction").eval()
     missing, unexpected = cond.load_state_dict(plain.state_dict(), strict=False)
     assert not unexpected and sorted(missing) == ["expert.task_in.bias", "expert.task_in.weight"]
@@ -261,8 +261,6 @@ def test_instruction_conditioned_expert_starts_as_time_only_and_reads_the_instru
         assert torch.allclose(v[2], v2[2], atol=1e-6) and not torch.allclose(v[0], v2[0], atol=1e-3)
         with pytest.raises(ValueError, match="needs the instruction"):
             cond.expert(x, t, kv, pmask)
-    with pytest.raises(UserError, match="not to 'act'"):
-        make_cfg("act", "model.expert_conditioning=time+instruction")
 
 
 def test_instruction_conditioning_trains_from_its_zero_start_also_under_lora():
@@ -277,10 +275,27 @@ def test_instruction_conditioning_trains_from_its_zero_start_also_under_lora():
         loss.backward()
         assert model.expert.task_in.weight.grad.abs().sum() > 0
     cond = make_model("foretac", "model.expert_conditioning=time+instruction")
+    time_only = make_model("foretac", "model.expert_conditioning=time")
     with pytest.raises(UserError, match="reads the instruction"):
-        make_model("foretac").load_init(cond.state_dict())
-    loaded, fresh = cond.load_init(make_model("foretac").state_dict())  # the other way: it starts fresh
+        time_only.load_init(cond.state_dict())
+    loaded, fresh = cond.load_init(time_only.state_dict())  # the other way: it starts fresh
     assert sorted(fresh) == ["expert.task_in.bias", "expert.task_in.weight"]
+
+
+def test_a_checkpoint_written_before_expert_conditioning_loads_as_time_only(tmp_path):
+    """Checkpoints whose config lacks the key were trained with the time-only expert; they load as one
+    (the default is now time+instruction, whose extra layer they lack)."""
+    cfg = make_cfg("foretac", "model.expert_conditioning=time")
+    model = seeded(0, lambda: foretac.build_model(cfg))
+    norm = {"state_q01": torch.zeros(7), "state_q99": torch.ones(7), "action_q01": torch.zeros(7),
+            "action_q99": torch.ones(7)}
+    foretac.save_checkpoint(tmp_path / "old.pt", model, cfg, norm, 0)
+    ck = torch.load(tmp_path / "old.pt", weights_only=True)
+    del ck["config"]["model"]["expert_conditioning"]
+    torch.save(ck, tmp_path / "old.pt")
+    loaded, back, _ = foretac.load_checkpoint(tmp_path / "old.pt")
+    assert back.model.expert_conditioning == "time" and loaded.expert.task_in is None
+    assert make_cfg("foretac").model.expert_conditioning == "time+instruction"  # what a new run gets
 
 
 def test_tactile_encoder_uses_change_from_first_frame():
@@ -385,10 +400,12 @@ def test_lora_freezes_base_and_starts_equal():
     base = make_model("vla")
     lora = make_model("foretac", "model.lora_rank=4", seed=1)
     loaded, fresh = lora.load_init(base.state_dict())
-    assert loaded and all("lora_" in k or not k.startswith(("backbone.", "expert.")) for k in fresh)
+    def pretrained(name: str) -> bool:  # the base's parts; the expert's instruction layer is new, like touch
+        return name.startswith(("backbone.", "expert.")) and not name.startswith("expert.task_in.")
+
+    assert loaded and all("lora_" in k or not pretrained(k) for k in fresh)
     for name, p in lora.named_parameters():
-        pretrained = name.startswith(("backbone.", "expert."))
-        assert p.requires_grad == ("lora_" in name or not pretrained), name
+        assert p.requires_grad == ("lora_" in name or not pretrained(name)), name
     # right after wrapping (B = 0), the adapted backbone + expert equal the base model's
     batch = make_batch(base.cfg)
     vla_lora = make_model("vla", "model.lora_rank=4", seed=2)
@@ -401,7 +418,7 @@ def test_lora_freezes_base_and_starts_equal():
     loss.backward()
     opt.step()
     for k, v in lora.state_dict().items():
-        if k.startswith(("backbone.", "expert.")) and "lora_" not in k:
+        if pretrained(k) and "lora_" not in k:
             assert torch.equal(v, before[k]), k
     assert any(not torch.equal(v, before[k]) for k, v in lora.state_dict().items() if "lora_B" in k)
 
