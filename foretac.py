@@ -43,6 +43,10 @@ Design choices and deviations from the paper (each repeated where it is implemen
   `data.from_delta` convert (`evaluate.Policy` adds the state back). With `action_frame: tcp` the six
   arm dims are the TCP pose relative to the TCP at t instead, and the rollout solves IK for the
   joint targets (`data.to_tcp_delta` / `from_tcp_delta`).
+- The action expert's adaptive norms read the instruction's mean word embedding besides the flow
+  time (`expert_conditioning: time+instruction`, default; π0.5's expert reads the time only), so
+  each of its layers can switch with the task; trained on four tasks, the time-only expert lost
+  the cap task it learns alone (results/).
 
 Tensor axis glossary; the shape comments of every file of the project use these letters:
     B       batch                          T   time steps of an episode
