@@ -684,10 +684,9 @@ class ForeTacVLA(PolicyModule):
         # The integration times are known in advance: every step's modulations in one call.
         times = 1.0 - dt * torch.arange(c.flow_steps, device=prefix.device, dtype=prefix.dtype)  # [flow_steps]
         task = self._task(obs, prefix.device)  # [B, D] or None
-        if task is None:
-            mods, n = self.expert.modulations(times), 1  # expert_layers × [flow_steps, 1, 9E]
-        else:  # one row per (step, sample), step-major
-            mods, n = self.expert.modulations(times.repeat_interleave(B), task.repeat(c.flow_steps, 1)), B
+        n = 1 if task is None else B  # rows per step: the time alone, or one per sample (step-major)
+        mods = self.expert.modulations(times.repeat_interleave(n), None if task is None else
+                                       task.repeat(c.flow_steps, 1))  # expert_layers × [flow_steps·n, 1, 9E]
         for i in range(c.flow_steps):
             t = times[i].expand(B)  # [B]
             step = [m[i * n:(i + 1) * n] for m in mods]  # expert_layers × [n, 1, 9E]
