@@ -4,6 +4,7 @@
   state, queries the model every `replan` steps and executes its chunk in between.
 - `evaluate(...)`: closed-loop rollouts in sim.py (or the real cell, through `make_env`), one JSONL
   line per episode as it goes (resumable), success rates with 95 % Wilson intervals (`summarize`),
+  success by third of each task's hidden-variable range (`hidden_thirds`),
   forecast MAE on the rollouts (`forecast_errors`) and on the held-out episodes
   (`heldout_forecast_mae`, paper Sec. IV-C), the held-out action error per task and action dim
   (`heldout_action_errors`: where the policy loses precision), optional GIFs (`write_gif`).
@@ -217,7 +218,10 @@ def heldout_action_errors(model: PolicyModule, ds: data.EpisodeDataset, device: 
 
 
 def rollout(env: Any, policy: Policy, seed: int, record: bool = False) -> dict:
-    """One closed-loop episode -> {success, steps, info, tactile [T, F, 7, 4], frames (when record)}."""
+    """One closed-loop episode -> {success, steps, info, tactile [T, F, 7, 4], frames (when record), hidden}.
+
+    `hidden`: the episode's hidden variable (`Task.hidden_summary`) where the cell knows it (the simulator),
+    else None; it is read after the rollout, for the report, and never reaches the policy."""
     obs, info = env.reset(seed=seed)
     policy.reset(seed)
     tactile, frames = [np.asarray(obs["tactile"], np.float32)], []
@@ -230,8 +234,9 @@ def rollout(env: Any, policy: Policy, seed: int, record: bool = False) -> dict:
         if record:
             frames.append((obs["images"], obs["tactile"]))
         steps += 1
+    summary = getattr(getattr(env, "task", None), "hidden_summary", None)
     return {"success": bool(info.get("success", False)), "steps": steps, "info": info,
-            "tactile": np.stack(tactile), "frames": frames}
+            "tactile": np.stack(tactile), "frames": frames, "hidden": summary() if callable(summary) else None}
 
 
 GIF_VIEW = 256  # px: each camera view is scaled up (nearest) to at least this size
@@ -392,6 +397,8 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
                        "success": r["success"], "steps": r["steps"], "wall_s": round(time.perf_counter() - t0, 2),
                        "forecast_mae": e.mean(0).tolist() if len(e) else None, "forecast_n": int(len(e)),
                        "info": {k: v for k, v in r["info"].items() if isinstance(v, (bool, int, float, str))}}
+                if r["hidden"] is not None:
+                    rec["hidden"] = r["hidden"]
                 append_jsonl(log, rec)
                 rows.append(rec)
                 if record_dir is not None:
@@ -442,6 +449,9 @@ def summarize(rows: list[dict], tasks: Sequence[str], variant: str, condition: s
         reasons = [r.get("info", {}).get("failure") or "unknown" for r in rows if r["task"] == task and not r["success"]]
         failures[task] = tally(reasons)
     res["failures"] = failures
+    by_hidden = {task: b for task in tasks if (b := hidden_thirds([r for r in rows if r["task"] == task]))}
+    if by_hidden:
+        res["by_hidden"] = by_hidden
     fm = [(r["forecast_mae"], r["forecast_n"]) for r in rows if r.get("forecast_mae")]
     if fm:
         w = np.array([n for _, n in fm], np.float64)
@@ -450,10 +460,41 @@ def summarize(rows: list[dict], tasks: Sequence[str], variant: str, condition: s
     return res
 
 
+HIDDEN_THIRDS = ((-1.0, -1 / 3), (-1 / 3, 1 / 3), (1 / 3, 1.0))  # of `Task.hidden_feature`'s [-1, 1]
+
+
+def hidden_thirds(rows: Sequence[dict]) -> dict | None:
+    """Successes and failure reasons of one task's episodes in the low, middle and high third of its hidden
+    variable's range (`Task.hidden_feature`: log scale for mass and stiffness; peg's signed offset puts the
+    holes off to one side in the low third, to the other in the high one): where in the range a policy
+    loses. Empty thirds are left out; None when an episode has no hidden variable (the real cell, old logs).
+
+    -> {"name", "unit", "thirds": [{"feature": [lo, hi], "values": [min, max] of the episodes (unit),
+        "successes", "trials", "failures": {reason: episodes}}, ...]}"""
+    if not rows or any("hidden" not in r for r in rows):
+        return None
+    thirds = []
+    for i, (lo, hi) in enumerate(HIDDEN_THIRDS):
+        last = i == len(HIDDEN_THIRDS) - 1
+        rs = [r for r in rows if lo <= r["hidden"]["feature"] and (r["hidden"]["feature"] < hi or last)]
+        if rs:
+            values = [r["hidden"]["value"] for r in rs]
+            thirds.append({"feature": [round(lo, 4), round(hi, 4)], "values": [min(values), max(values)],
+                           "successes": sum(r["success"] for r in rs), "trials": len(rs),
+                           "failures": tally([r.get("info", {}).get("failure") or "unknown" for r in rs if not r["success"]])})
+    return {"name": rows[0]["hidden"]["name"], "unit": rows[0]["hidden"]["unit"], "thirds": thirds}
+
+
+def _num(x: float) -> str:
+    """3 significant digits, without an exponent up to 6 digits: 0.687, 28.9, 3830."""
+    return f"{x:.3g}" if abs(x) < 1000 else f"{x:.0f}"
+
+
 def results_table(results: Sequence[dict]) -> str:
     """A Table-I-like text table: successes/trials per task and the average, each with its 95 % Wilson
     interval on the row below; then the forecast MAE of each result, one line per kind, the held-out
-    action error per task, and why its failed episodes failed (`info["failure"]`)."""
+    action error per task, why its failed episodes failed (`info["failure"]`), and where in each task's
+    hidden-variable range they lie (`hidden_thirds`)."""
     tasks = list(results[0]["tasks"])
 
     def ci(cell: dict) -> str:
@@ -482,4 +523,10 @@ def results_table(results: Sequence[dict]) -> str:
                           for t in tasks if r.get("failures", {}).get(t))
         if fails:
             notes.append(f"{r['variant']} ({r['condition']}): failures: {fails}")
+        for t, h in r.get("by_hidden", {}).items():
+            cells = [f"{_num(c['values'][0])}..{_num(c['values'][1])} {c['successes']}/{c['trials']}"
+                     + (" (" + ", ".join(f"{n} {why}" for why, n in c["failures"].items()) + ")" if c["failures"] else "")
+                     for c in h["thirds"]]
+            notes.append(f"{r['variant']} ({r['condition']}): {t} by {h['name']} ({h['unit']}), low to high third: "
+                         + "; ".join(cells))
     return "\n".join([format_table(["variant", "condition", *tasks, "average"], rows, left=2), *notes])

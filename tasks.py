@@ -192,8 +192,16 @@ class Task:
 
     def hidden_feature(self) -> float:
         """The hidden variable scaled to [-1, 1] over its range (log scale where it is drawn log-uniformly);
-        only for `SimConfig.privileged_state`, the learner-capacity check."""
+        for `SimConfig.privileged_state` (the learner-capacity check) and for reports (`hidden_summary`)."""
         raise NotImplementedError
+
+    HIDDEN: tuple[str, str, float] = ("", "", 1.0)  # (key of `hidden` that is drawn, unit, scale to that unit)
+
+    def hidden_summary(self) -> dict:
+        """The drawn hidden variable as evaluation reports it: {"name", "unit", "value" (in unit), "feature"}."""
+        key, unit, scale = self.HIDDEN
+        return {"name": key.replace("_", " "), "unit": unit, "value": float(self.hidden[key]) * scale,
+                "feature": float(self.hidden_feature())}
 
     FAILURES: tuple[str, ...] = ()  # every reason `failure` can give, in the order tables list them
 
@@ -222,6 +230,7 @@ class PegTask(Task):
     """Peg insertion; hidden offset of the hole along the closing axis (world y)."""
 
     name = "peg"
+    HIDDEN = ("hole_offset_y", "mm", 1e3)
     PEG_HALF = (0.01, 0.01, 0.03)  # m, 20 x 20 x 60 mm peg
     Z_TOP = 0.03  # m, top of the hole block
     GRIP = 0.95  # command: 8 mm per finger past the 20 mm peg -> ~8 N per pad
@@ -284,6 +293,7 @@ class ChipTask(Task):
     """Fragile chip of hidden mass and breaking force: pick from the table, place in the tray."""
 
     name = "chip"
+    HIDDEN = ("mass", "g", 1e3)
     CHIP_HALF = (0.015, 0.010, 0.008)  # m, 30 x 20 x 16 mm package: about 3 taxel rows in the grasp
     GRASP_Z = 0.0015  # m, fingertip height above the table when grasping
     TRAY_INNER = (0.045, 0.035)  # m, half inner size of the tray
@@ -364,6 +374,7 @@ class CapTask(Task):
     """Cap on a fixed bottle; hidden number of turns before the thread releases."""
 
     name = "cap"
+    HIDDEN = ("turns", "turns", 1.0)
     CAP_R, CAP_H, CAP_Z = 0.018, 0.02, 0.11  # m: cap radius, height, centre height when seated
 
     def build(self, rng):
@@ -437,6 +448,7 @@ class WipeTask(Task):
     """Eraser pressed on a vertical board whose compliant mount has hidden stiffness; wipe the marked strip."""
 
     name = "wipe"
+    HIDDEN = ("stiffness", "N/m", 1.0)
     N_MARKS, MARK_PITCH, STRIP_Z = 10, 0.02, 0.07  # marks along x on the board face, strip height (m)
     HANDLE = ((0.02, 0.01, 0.0175), (0, 0, -0.00425))  # half extents, centre rel. TCP: gripped part
     FELT = ((0.025, 0.045, 0.01), (0, 0.035, -0.03175))  # below the fingertips, reaches 25 mm past the palm

@@ -24,6 +24,7 @@ import evaluate
 import foretac
 import kinematics
 import pipeline
+import sim
 import synthetic
 import train
 from common import UserError
@@ -472,6 +473,44 @@ def test_policy_and_evaluate_resume(dataset, tmp_path):
     # the line env gives no info["failure"]: its failed episodes count as "unknown"
     assert res["failures"] == {"peg": {"unknown": 2}, "chip": {"unknown": 2}}
     assert table[7] == "foretac (normal): failures: peg 2 unknown; chip 2 unknown"
+
+
+def test_hidden_thirds_bin_episodes_by_their_hidden_variable():
+    def row(feature, value, success, why=None):
+        return {"task": "chip", "success": success, "info": {"failure": why},
+                "hidden": {"name": "mass", "unit": "g", "feature": feature, "value": value}}
+
+    rows = [row(-1.0, 20, False, "chip broken"), row(-0.4, 40, False, "chip broken"), row(-0.34, 41, True),
+            row(0.2, 90, False, "chip dropped"), row(1.0, 320, True)]  # both ends of [-1, 1] belong to a third
+    h = evaluate.hidden_thirds(rows)
+    assert h["name"] == "mass" and h["unit"] == "g"
+    assert [(c["values"], c["successes"], c["trials"], c["failures"]) for c in h["thirds"]] == [
+        ([20, 41], 1, 3, {"chip broken": 2}), ([90, 90], 0, 1, {"chip dropped": 1}), ([320, 320], 1, 1, {})]
+    assert evaluate.hidden_thirds(rows[3:4])["thirds"][0]["feature"] == [round(-1 / 3, 4), round(1 / 3, 4)]  # empty thirds left out
+    assert evaluate.hidden_thirds(rows + [{"task": "chip", "success": True}]) is None  # one episode without it
+    res = evaluate.summarize(rows, ["chip"], "foretac", "normal", "x.pt")
+    assert res["by_hidden"]["chip"] == h
+    line = evaluate.results_table([res]).splitlines()[-1]
+    assert line == ("foretac (normal): chip by mass (g), low to high third: 20..41 1/3 (2 chip broken); "
+                    "90..90 0/1 (1 chip dropped); 320..320 1/1")
+
+
+def test_rollout_reports_the_hidden_variable_of_a_simulated_episode():
+    class Still:  # holds the state it is given: the arm's joints and the gripper's closure
+        def reset(self, seed):
+            pass
+
+        def act(self, obs):
+            return np.asarray(obs["state"][:7], np.float64)
+
+    env = sim.Env("chip", render=False, config=sim.config_from({"max_steps": {"chip": 3}}))
+    try:
+        r = evaluate.rollout(env, Still(), 5)
+        assert r["steps"] == 3 and r["hidden"] == env.task.hidden_summary()
+        assert r["hidden"]["value"] == pytest.approx(1e3 * env.task.hidden["mass"])
+    finally:
+        env.close()
+    assert evaluate.rollout(_LineEnv(), Still(), 5)["hidden"] is None  # a cell that does not know it
 
 
 def test_eval_seeds_never_overlap_collection_seeds(dataset, tmp_path):

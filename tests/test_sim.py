@@ -514,6 +514,25 @@ def test_doing_nothing_fails_for_the_reason_it_should(task, why):
         env.close()
 
 
+@pytest.mark.parametrize("task, key, unit, scale", [("peg", "hole_offset_y", "mm", 1e3), ("chip", "mass", "g", 1e3),
+                                                  ("cap", "turns", "turns", 1.0), ("wipe", "stiffness", "N/m", 1.0)])
+def test_hidden_summary_reports_the_drawn_variable(task, key, unit, scale):
+    """What evaluation reports of an episode's hidden variable is the value drawn at reset, in its unit."""
+    env = sim.Env(task, render=False)
+    try:
+        features = []
+        for seed in range(6):
+            env.reset(seed=seed)
+            h = env.task.hidden_summary()
+            assert h["name"] == key.replace("_", " ") and h["unit"] == unit
+            assert h["value"] == pytest.approx(env.task.hidden[key] * scale)
+            assert h["feature"] == env.task.hidden_feature() and -1 <= h["feature"] <= 1
+            features.append(h["feature"])
+        assert len(set(features)) == 6  # drawn anew for each seed
+    finally:
+        env.close()
+
+
 def test_opening_the_gripper_drops_the_peg_and_a_success_has_no_failure():
     env = sim.Env("peg", render=False)
     try:
