@@ -374,6 +374,24 @@ def failures_md(report: dict) -> str:
         cells = report["experts"][mode]["normal"]
         lines.append(f"| scripted `{mode}` | " + " | ".join(
             ", ".join(f"{n} {w}" for w, n in cells[t]["failures"].items()) or "–" for t in TASKS) + " |")
+    lines += ["", "Successes in the low, middle and high third of each task's hidden-variable range "
+              "(`evaluate.hidden_thirds`: hole offset to one side or the other, chip mass, cap turns, board stiffness; "
+              "log scale for mass and stiffness), all training seeds pooled; – where no episode fell in a third.", "",
+              "| variant | " + " | ".join(TASKS) + " |", "|---|" + "---|" * len(TASKS)]
+    for v in VARIANTS:
+        res = [r for r in _runs_of(report, v) if "by_hidden" in r]
+        if not res:
+            continue
+        cells = []
+        for t in TASKS:
+            pooled = [[0, 0] for _ in evaluate.HIDDEN_THIRDS]
+            for r in res:
+                for c in r["by_hidden"].get(t, {}).get("thirds", []):
+                    i = [round(lo, 4) for lo, _ in evaluate.HIDDEN_THIRDS].index(c["feature"][0])
+                    pooled[i][0] += c["successes"]
+                    pooled[i][1] += c["trials"]
+            cells.append(" · ".join(f"{k}/{n}" if n else "–" for k, n in pooled))
+        lines.append(f"| `{v}` | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -158,15 +158,25 @@ class Tokenizer:
     bucket instead of crashing. crc32 (not Python's salted `hash`) keeps ids equal across processes.
     """
 
+    CACHE = 4096  # texts remembered; a batch repeats a few instructions, so each is split into words once
+
     def __init__(self, vocab_size: int, max_tokens: int):
         self.vocab_size, self.max_tokens = vocab_size, max_tokens
+        self._rows: dict[str, list[int]] = {}  # text -> its Lt ids, zero-padded
+
+    def row(self, text: str) -> list[int]:
+        """One text's ids [Lt]: its first Lt words' buckets, then 0s."""
+        row = self._rows.get(text)
+        if row is None:
+            words = re.findall(r"[a-z0-9]+", str(text).lower())[: self.max_tokens]
+            row = [1 + zlib.crc32(w.encode()) % (self.vocab_size - 1) for w in words]
+            row += [0] * (self.max_tokens - len(row))
+            if len(self._rows) < self.CACHE:
+                self._rows[text] = row
+        return row
 
     def __call__(self, texts: Sequence[str], device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
-        ids = torch.zeros(len(texts), self.max_tokens, dtype=torch.long)  # [B, Lt]
-        for i, text in enumerate(texts):
-            words = re.findall(r"[a-z0-9]+", str(text).lower())[: self.max_tokens]
-            for j, w in enumerate(words):
-                ids[i, j] = 1 + zlib.crc32(w.encode()) % (self.vocab_size - 1)
+        ids = torch.tensor([self.row(t) for t in texts], dtype=torch.long).reshape(len(texts), self.max_tokens)
         ids = ids.to(device)
         return ids, ids != 0  # ids [B, Lt], mask [B, Lt]
 

@@ -180,6 +180,11 @@ def test_bench_quick_preset_end_to_end_writes_every_report_file_and_resumes(tmp_
     for name in ("table1.md", "table2.md", "robustness.md", "failures.md"):
         text = (out / name).read_text()
         assert text.startswith("# ") and "| peg | chip | cap | wipe |" in text, name
+    thirds = (out / "failures.md").read_text().split("Successes in the low, middle and high third")[1]
+    row = next(line for line in thirds.splitlines() if line.startswith("| `foretac` |"))
+    cells = [c.split(" · ") for c in row.strip("| ").split(" | ")[1:]]
+    assert len(cells) == 4 and all(len(c) == 3 for c in cells)
+    assert sum(int(x.split("/")[1]) for c in cells for x in c if x != "–") == 2 * 4  # 2 seeds x 4 tasks x 1 trial
     t1 = (out / "table1.md").read_text()
     assert "(20/20)" in t1 and "`act`" in t1 and "scripted `tactile` teacher" in t1  # paper beside ours, experts
     assert "`concat`" in (out / "table2.md").read_text() and "`act`" not in (out / "table2.md").read_text()

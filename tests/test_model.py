@@ -338,6 +338,14 @@ def test_tokenizer_handles_unknown_words_and_is_stable():
     assert ids.shape == (2, 6) and mask.tolist()[0] == [True] * 3 + [False] * 3 and mask[1].all()
     assert ((ids >= 0) & (ids < 64)).all()
     assert torch.equal(tok(["insert the peg"])[0][0, :3], ids[0, :3])
+    import zlib
+    assert ids[0, 2].item() == 1 + zlib.crc32(b"peg") % 63  # the bucket of a word, by hand
+    # a text seen before (remembered) and one seen with a full memory give what a fresh tokenizer gives
+    fresh = foretac.Tokenizer(vocab_size=64, max_tokens=6)
+    tok.CACHE = len(tok._rows)
+    texts = ["Insert the PEG!", "wipe the board", "Insert the PEG!"]
+    assert torch.equal(tok(texts)[0], fresh(texts)[0]) and "wipe the board" not in tok._rows
+    assert tok([])[0].shape == (0, 6)
 
 
 def test_state_discretized_into_256_bins():
