@@ -822,13 +822,19 @@ def reshaped_tensors(own: dict[str, torch.Tensor], other: dict[str, torch.Tensor
     return [k for k in own if k in other and own[k].shape != other[k].shape]
 
 
+# Config keys added after checkpoints were written, each with the value that reproduces the code those
+# checkpoints were trained with (the key's absence is that code): (section, key, value before the key).
+ADDED_KEYS = (("model", "expert_conditioning", "time"),)  # before it, the expert read the flow time only
+
+
 def checkpoint_config(ck: dict) -> Config:
-    """The Config a checkpoint (a `read_checkpoint` dict) was trained with. A key added to the config
-    after the checkpoint was written takes the value that reproduces the code it was trained with."""
+    """The Config a checkpoint (a `read_checkpoint` dict) was trained with, `ADDED_KEYS` filled in."""
     cfg = ck["config"]
-    model = cfg.get("model") if isinstance(cfg, dict) else None
-    if isinstance(model, dict) and "expert_conditioning" not in model:  # before the key: a time-only expert
-        cfg = {**cfg, "model": {**model, "expert_conditioning": "time"}}
+    if isinstance(cfg, dict):
+        for section, key, old in ADDED_KEYS:
+            part = cfg.get(section)
+            if isinstance(part, dict) and key not in part:
+                cfg = {**cfg, section: {**part, key: old}}
     return from_dict(Config, cfg)
 
 
