@@ -295,10 +295,7 @@ class ChipTask(Task):
     name = "chip"
     HIDDEN = ("mass", "g", 1e3)
     CHIP_HALF = (0.015, 0.010, 0.008)  # m, 30 x 20 x 16 mm package: about 3 taxel rows in the grasp
-    GRASP_Z = 0.003  # m, fingertip height above the table when grasping. At 1.5 mm the shipped policy, ending its
-    #   descent up to 1.5 mm below the teacher's, dragged its fingertips on the table in 11 of 20 episodes, and the
-    #   squeeze that followed broke 6 of those chips; at 3 mm the chip still fills ~2.4 of the pad's 7 rows and the
-    #   tactile teacher keeps 40/40 (4 mm: 37/40)
+    GRASP_Z = 0.0015  # m, fingertip height above the table when grasping
     TRAY_INNER = (0.045, 0.035)  # m, half inner size of the tray
     FLOOR = 0.005  # m, tray floor top
 
