@@ -387,9 +387,8 @@ def failures_md(report: dict) -> str:
             pooled = [[0, 0] for _ in evaluate.HIDDEN_THIRDS]
             for r in res:
                 for c in r["by_hidden"].get(t, {}).get("thirds", []):
-                    i = [round(lo, 4) for lo, _ in evaluate.HIDDEN_THIRDS].index(c["feature"][0])
-                    pooled[i][0] += c["successes"]
-                    pooled[i][1] += c["trials"]
+                    pooled[c["third"]][0] += c["successes"]
+                    pooled[c["third"]][1] += c["trials"]
             cells.append(" · ".join(f"{k}/{n}" if n else "–" for k, n in pooled))
         lines.append(f"| `{v}` | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

@@ -469,7 +469,7 @@ def hidden_thirds(rows: Sequence[dict]) -> dict | None:
     holes off to one side in the low third, to the other in the high one): where in the range a policy
     loses. Empty thirds are left out; None when an episode has no hidden variable (the real cell, old logs).
 
-    -> {"name", "unit", "thirds": [{"feature": [lo, hi], "values": [min, max] of the episodes (unit),
+    -> {"name", "unit", "thirds": [{"third": 0 low .. 2 high, "feature": [lo, hi], "values": [min, max] (unit),
         "successes", "trials", "failures": {reason: episodes}}, ...]}"""
     if not rows or any("hidden" not in r for r in rows):
         return None
@@ -479,7 +479,7 @@ def hidden_thirds(rows: Sequence[dict]) -> dict | None:
         rs = [r for r in rows if lo <= r["hidden"]["feature"] and (r["hidden"]["feature"] < hi or last)]
         if rs:
             values = [r["hidden"]["value"] for r in rs]
-            thirds.append({"feature": [round(lo, 4), round(hi, 4)], "values": [min(values), max(values)],
+            thirds.append({"third": i, "feature": [round(lo, 4), round(hi, 4)], "values": [min(values), max(values)],
                            "successes": sum(r["success"] for r in rs), "trials": len(rs),
                            "failures": tally([r.get("info", {}).get("failure") or "unknown" for r in rs if not r["success"]])})
     return {"name": rows[0]["hidden"]["name"], "unit": rows[0]["hidden"]["unit"], "thirds": thirds}
