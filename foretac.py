@@ -526,12 +526,15 @@ class PolicyModule(nn.Module):
 
         Copies every tensor whose name and shape match; LoRA adapters and modules the source lacks
         keep their fresh initialization. -> (loaded names, names left at initialization).
-        A shape mismatch on a shared name means an incompatible config and is a UserError.
+        The backbone and expert must be wholly taken over: a source tensor there that this model lacks
+        (it would be dropped and the rest run without it) or a shape mismatch on a shared name means an
+        incompatible config and is a UserError. Source tensors elsewhere (e.g. touch modules) may be left out.
         """
         own = self.state_dict()
-        if "expert.task_in.weight" in state and "expert.task_in.weight" not in own:
-            raise UserError("the init checkpoint's action expert reads the instruction (model.expert_conditioning "
-                            "'time+instruction') and this config's does not; set the same expert_conditioning.")
+        dropped = [k for k in state if k.startswith(("backbone.", "expert.")) and k not in own]
+        if dropped:
+            hint = next(v for part, v in _DROPPED_HINTS.items() if part in dropped[0])  # "" matches every name
+            raise UserError(f"the init checkpoint's '{dropped[0]}' has no place in this model, which would drop it; {hint}")
         bad = reshaped_tensors(own, state)
         if bad:
             raise UserError(f"the init checkpoint does not fit this model (e.g. '{bad[0]}' has shape "
@@ -544,6 +547,17 @@ class PolicyModule(nn.Module):
 
     def num_params(self, trainable_only: bool = False) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
+
+
+# What to tell a user whose init checkpoint has backbone or expert tensors this model lacks, by a part of the
+# tensor's name; the first part found in it wins.
+_DROPPED_HINTS = {
+    "task_in": "its action expert reads the instruction (model.expert_conditioning 'time+instruction'); set the same "
+               "expert_conditioning.",
+    "lora_": "it was trained with LoRA adapters, whose update would be lost; set the same model.lora_rank and "
+             "lora_alpha, or initialize from its base model.",
+    "": "use the same backbone and expert config (vision_stem, state_encoding, layers).",
+}
 
 
 def build_model(cfg: Config | ModelConfig) -> PolicyModule:

@@ -436,6 +436,19 @@ def test_load_init_rejects_incompatible_backbone():
     wide = make_model("vla", "model.width=64", "model.expert_width=64")
     with pytest.raises(UserError, match="does not fit"):
         wide.load_init(small.state_dict())
+    # a backbone or expert tensor the model lacks would be dropped silently: refused, with the reason
+    deep = make_model("vla", "model.vl_layers=3")
+    with pytest.raises(UserError, match="no place in this model.*same backbone and expert config"):
+        small.load_init(deep.state_dict())
+    adapted = make_model("vla", "model.lora_rank=4")
+    with pytest.raises(UserError, match="LoRA adapters"):
+        small.load_init(adapted.state_dict())
+    # modules outside backbone and expert may be left out: a vla takes a foretac's shared parts, and only those
+    tactile = make_model("foretac", seed=3)
+    loaded, fresh = small.load_init(tactile.state_dict())
+    assert not fresh and sorted(loaded) == sorted(small.state_dict())
+    assert any(k not in small.state_dict() for k in tactile.state_dict())
+    assert all(torch.equal(v, tactile.state_dict()[k]) for k, v in small.state_dict().items())
 
 
 # ---------------------------------------------------------------------------------------------
