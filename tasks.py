@@ -754,17 +754,19 @@ class Expert:
             turns = t.hidden["turns"] + 0.1 if self.mode == "oracle" else cfg.cap_turns_nominal
             yaw = self.yaw + 2 * math.pi * turns
             yield from self._move(self.tcp + (0, 0, pitch * turns), 1.0, yaw=yaw)
-        else:  # quarter turns; after each, pull up 8 mm: an engaged cap stays and the pads slide up it
-            turned = 0.0
-            while turned < 1.6:
-                turned += 0.25
-                yield from self._move(self.tcp + (0, 0, pitch * 0.25), 1.0, yaw=self.yaw + math.pi / 2)
+        else:  # quarter turns; after each, pull up 8 mm: an engaged cap stays and the pads slide up it.
+            # Each later quarter turn is made on the way back down from the pull, so no state recurs: were the
+            # descent and the turn separate moves, the state after descending would equal the state after the
+            # previous turn, and only the script's memory would tell "pull next" from "turn next".
+            turned, down = 0.25, 0.0
+            while True:
+                yield from self._move(self.tcp + (0, 0, pitch * 0.25 - down), 1.0, yaw=self.yaw + math.pi / 2)
                 c0 = self._row_centroid()
                 yield from self._move(self.tcp + (0, 0, 0.008), 0.08)
                 yield from self._hold(3)
-                if not self._row_centroid() - c0 > 0.3:
+                if not self._row_centroid() - c0 > 0.3 or turned >= 1.6:
                     break
-                yield from self._move(self.tcp - (0, 0, 0.008), 0.08)
+                turned, down = turned + 0.25, 0.008
         yield from self._move(self.tcp + (0, 0, 0.05), 0.06)
         yield from self._hold_forever()
 

@@ -586,6 +586,32 @@ def test_tactile_teacher_acts_alike_until_the_observations_differ(task):
             e.close()
 
 
+def test_cap_teacher_never_lowers_without_turning():
+    """After a pull test the tactile teacher goes back down while making the next quarter turn, so the
+    state at the bottom of a descent (joints, grip, cap) never repeats a state from which it did something
+    else: every step that lowers the grasped cap also turns the wrist."""
+    cfg = dataclasses.replace(sim.SimConfig(pose_scale=0.0), cap_turns_range=(1.1, 1.2))
+    env = sim.Env("cap", render=False, config=cfg)
+    try:
+        expert = tasks.Expert(env, "tactile", detours=False)
+        obs, _ = env.reset(seed=5)
+        expert.reset()
+        trace, done = [], False  # (TCP z, yaw) commanded at each step
+        while not done:
+            obs, _, term, trunc, info = env.step(expert.act(obs))
+            trace.append((float(expert.tcp[2]), float(expert.yaw)))
+            done = term or trunc
+        assert info["success"], info
+        z, yaw = np.array(trace).T
+        gripped = np.flatnonzero(np.abs(yaw - yaw[0]) > 1e-9)[0]  # from the first turn on
+        dz, dyaw = np.diff(z[gripped:]), np.diff(yaw[gripped:])
+        lowering = dz < -1e-6
+        assert lowering.sum() > 20  # several descents after pull tests happened
+        assert np.all(np.abs(dyaw[lowering]) > 1e-6), "the teacher lowered the cap without turning it"
+    finally:
+        env.close()
+
+
 def test_hidden_variables_are_invisible_to_the_cameras():
     """With objects at fixed places, two seeds with different hidden variables render the same images."""
     cfg = sim.SimConfig(pose_scale=0.0)
