@@ -240,11 +240,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
         import foretac
         import robot
 
-        size = foretac.checkpoint_config(foretac.read_checkpoint(args.ckpt)).model.image_size
+        ck = foretac.read_checkpoint(args.ckpt)
+        size = foretac.checkpoint_config(ck).model.image_size
         rcfg = dataclasses.replace(robot.load_robot_config(args.robot), image_size=(size, size))  # the model's size
+        trained = json.loads((ck.get("extra") or {}).get("sim_config") or "null") or {}
+        grip_state = bool(trained.get("grip_command_state", False))  # the state the policy was trained on
 
         def make_env(task: str):
-            return robot.RealEnv(rcfg, task=task, dry_run=args.dry_run, yes=args.yes)
+            return robot.RealEnv(rcfg, task=task, dry_run=args.dry_run, yes=args.yes, grip_command_state=grip_state)
     res = evaluate.evaluate(args.ckpt, tasks, args.trials, out, condition=args.condition,
                             seed=args.seed, record_dir=args.record, device=args.device, replan=args.replan,
                             ensemble=args.ensemble, noise=args.noise,

@@ -341,12 +341,17 @@ class RealEnv:
     plus deadline_missed, limits (the safety limits that changed this step's target), commanded
     (the joint target sent) and stop_reason when a safety stop ended the episode. reward = success.
     Whoever creates a RealEnv closes it in a `finally`: `close()` stops the arm.
+    grip_command_state: append the gripper command in force, as last sent on the POS grid (0 before any),
+    to obs["state"], for a policy trained with `sim.SimConfig.grip_command_state`.
     """
 
     def __init__(self, cfg: RobotConfig, task: str = "peg", *, arm: Arm | None = None, gripper: Gripper | None = None,
                  tactile: TactilePads | None = None, cameras: Cameras | None = None, keys: OperatorKeys | None = None,
-                 dry_run: bool = False, yes: bool = False, log: Callable[[str], None] = print):
+                 dry_run: bool = False, yes: bool = False, log: Callable[[str], None] = print,
+                 grip_command_state: bool = False):
         self.cfg = cfg
+        self.grip_command_state = grip_command_state  # obs["state"] gets the gripper command in force (S = 8)
+        self._grip_cmd = 0.0
         self.task = task
         self.instruction = cfg.instruction(task)
         self.dry_run = dry_run
@@ -385,7 +390,8 @@ class RealEnv:
         """(obs, unclipped normalized tactile [F, 7, 4]) read from every sensor now."""
         q = self.arm.q()
         tactile, tactile_raw = self.tactile.read()
-        state = np.concatenate([q, [self.gripper.opening()]]).astype(np.float32)  # [S]
+        state = [q, [self.gripper.opening()], [self._grip_cmd] if self.grip_command_state else []]
+        state = np.concatenate(state).astype(np.float32)  # [S]
         obs = {"images": self.cameras.read(), "state": state, "tactile": tactile, "instruction": self.instruction}
         return obs, tactile_raw
 
@@ -411,7 +417,9 @@ class RealEnv:
         else:
             self.arm.servo(q_safe)
             if gripper is not None:
-                self.gripper.move(gripper)
+                pos = self.gripper.move(gripper)
+                g = self.gripper.cfg
+                self._grip_cmd = (pos - g.pos_open) / (g.pos_closed - g.pos_open)  # as sent, on the POS grid
         result = self._observe() if observe else None
         self.arm.wait_period(t0)
         return result

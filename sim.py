@@ -104,9 +104,13 @@ class SimConfig:
     # object and start poses
     pose_scale: float = 1.0  # scales every per-episode pose offset (objects +-2-4 cm, start +-1-2 cm at 1):
     #   0 puts each task's objects and start pose at their nominal places, so only the hidden variable changes
+    grip_command_state: bool = False  # append the gripper command in force (the last action's, 0..1) to
+    #   obs["state"] (S = 8). The fingers stop at a grasped object, so the closure alone does not say how hard
+    #   they squeeze; command minus closure does (the drive is a spring: force per pad = k s/2 (cmd - closure)).
+    #   A real cell knows the command it sent last (the 2F-85 also echoes it, register PRE).
     privileged_state: bool = False  # a diagnostic, never the task: append the hidden variable, scaled to
-    #   [-1, 1] (`Task.hidden_feature`), to obs["state"] (S = 8), to check whether a policy that is told it
-    #   learns the oracle (the learner-capacity check)
+    #   [-1, 1] (`Task.hidden_feature`), to obs["state"] (last, after the gripper command when that is on),
+    #   to check whether a policy that is told it learns the oracle (the learner-capacity check)
     # peg
     peg_offset_range: tuple[float, float] = (0.0015, 0.004)  # m, |hidden hole offset|: > clearance, < chamfer
     peg_clearance: float = 0.0005  # m per side; tight fit, so a visible-pose insertion jams
@@ -423,7 +427,8 @@ class Env:
     """One PyBullet cell for one task; Gymnasium-style `reset(seed)` / `step(action)` without depending on it.
 
     obs = {"images": uint8 [V, C, Hi, Wi] (external, wrist; Hi = Wi = image_size; absent with render=False),
-           "state": float32 [S] (6 joint positions rad, gripper closure 0 open..1 closed),
+           "state": float32 [S] (6 joint positions rad, gripper closure 0 open..1 closed; then the gripper
+                    command with `grip_command_state`, the hidden variable with `privileged_state`),
            "tactile": float32 [F, 7, 4] (left = +y finger of the tool, right), "instruction": str}
     (axis letters: the glossary at the top of foretac.py)
     info = {"success": bool, "failed": bool (irrecoverable: broken chip, damaged board),
@@ -635,9 +640,11 @@ class Env:
         return pb.computeViewMatrix(eye.tolist(), target.tolist(), (-R[:, 0]).tolist(), physicsClientId=self.cid)
 
     def _observe(self) -> dict:
-        state = self.joint_state()  # [S]
+        state = self.joint_state()  # [7]
+        if self.cfg.grip_command_state:
+            state = np.append(state, np.float32(self.grip_cmd))  # [8]
         if self.cfg.privileged_state:
-            state = np.append(state, np.float32(self.task.hidden_feature()))  # [S + 1]
+            state = np.append(state, np.float32(self.task.hidden_feature()))  # [S]
         obs = {"state": state,
                "tactile": self.pads.read(self.rng),
                "instruction": self.instruction}

@@ -429,6 +429,21 @@ def test_realenv_obs_match_sim_interface(cell):
         env.step(np.zeros(7))
 
 
+def test_realenv_grip_command_state_reports_the_command_as_sent(cell):
+    """S = 8 as sim.Env's grip_command_state: the last command on the gripper's POS grid, 0 after homing."""
+    cfg, make, ur, urcap, tsf, logs = cell
+    env = make(grip_command_state=True)
+    obs, _ = env.reset()
+    assert obs["state"].shape == (8,) and obs["state"].dtype == np.float32 and obs["state"][7] == 0.0
+    home = np.array(cfg.arm.home_q)
+    g = env.gripper.cfg
+    for command in (0.5, 1.7, 0.25):
+        obs = env.step(np.concatenate([home, [command]]))[0]
+        sent = (urcap.reg["PRE"] - g.pos_open) / (g.pos_closed - g.pos_open)
+        assert obs["state"][7] == pytest.approx(sent) and abs(sent - min(command, 1.0)) < 1 / 255
+    assert make().reset()[0]["state"].shape == (7,)  # off by default
+
+
 @pytest.mark.parametrize("bad", [5, 6])  # a joint target, the gripper command
 @pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
 def test_realenv_nonfinite_action_stops_the_arm(cell, bad, value):

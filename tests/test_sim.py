@@ -645,3 +645,29 @@ def test_privileged_state_appends_the_scaled_hidden_variable(task):
     plain = sim.Env(task, render=False)
     assert plain.reset(seed=0)[0]["state"].shape == (7,)
     plain.close()
+
+
+def test_grip_command_state_appends_the_command_in_force_and_changes_nothing_else():
+    """S = 8: the last gripper command (clipped to [0, 1]), the start grip after reset; the 7 other entries
+    and the physics are those of a cell without it. With privileged_state too, the hidden variable is last."""
+    on = sim.Env("chip", render=False, config=sim.SimConfig(grip_command_state=True, pose_scale=0.0))
+    off = sim.Env("chip", render=False, config=sim.SimConfig(pose_scale=0.0))
+    both = sim.Env("chip", render=False, config=sim.SimConfig(grip_command_state=True, privileged_state=True))
+    try:
+        a, _ = on.reset(seed=3)
+        b, _ = off.reset(seed=3)
+        assert a["state"].shape == (8,) and b["state"].shape == (7,)
+        assert a["state"][7] == np.float32(on.task.start_grip)
+        q = np.asarray(b["state"][:6], dtype=np.float64)
+        for g, want in ((0.6, 0.6), (1.7, 1.0), (-0.2, 0.0), (0.35, 0.35)):
+            a = on.step(np.append(q, g))[0]
+            b = off.step(np.append(q, g))[0]
+            assert a["state"][7] == np.float32(want), (g, a["state"])
+            np.testing.assert_array_equal(a["state"][:7], b["state"])
+            np.testing.assert_array_equal(a["tactile"], b["tactile"])
+        s = both.reset(seed=3)[0]["state"]
+        assert s.shape == (9,) and s[7] == np.float32(both.task.start_grip)
+        assert s[8] == np.float32(both.task.hidden_feature())
+    finally:
+        for e in (on, off, both):
+            e.close()
