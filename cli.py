@@ -243,8 +243,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         ck = foretac.read_checkpoint(args.ckpt)
         size = foretac.checkpoint_config(ck).model.image_size
         rcfg = dataclasses.replace(robot.load_robot_config(args.robot), image_size=(size, size))  # the model's size
-        trained = json.loads((ck.get("extra") or {}).get("sim_config") or "null") or {}
-        grip_state = bool(trained.get("grip_command_state", False))  # the state the policy was trained on
+        grip_state = bool(evaluate.trained_sim_settings(ck).get("grip_command_state", False))  # as in training
 
         def make_env(task: str):
             return robot.RealEnv(rcfg, task=task, dry_run=args.dry_run, yes=args.yes, grip_command_state=grip_state)

@@ -327,6 +327,12 @@ def write_gif(path: Path, frames: list, fps: int = 20, every: int = 3, title: st
         pics[0].save(tmp, format="GIF", save_all=True, append_images=pics[1:], duration=int(1000 / fps), loop=0)
 
 
+def trained_sim_settings(ck: dict) -> dict:
+    """The `sim.SimConfig` fields the checkpoint's training data was collected with ({} if none were stored)."""
+    raw = (ck.get("extra") or {}).get("sim_config")
+    return json.loads(raw) if raw not in (None, "null") else {}
+
+
 def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str | Path, condition: str = "normal",
              seed: int | None = None, record_dir: str | Path | None = None, device: str = "auto",
              replan: int | None = None, make_env: Callable | None = None, progress: bool = True,
@@ -354,8 +360,7 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
                         f"the collection seeds (default {EvalConfig().seed}).")
     sim_cfg = None
     if make_env is None:
-        trained = ck["extra"].get("sim_config")
-        settings = {**(json.loads(trained) if trained not in (None, "null") else {}), **(sim_overrides or {})}
+        settings = {**trained_sim_settings(ck), **(sim_overrides or {})}
         sim_cfg = sim.config_from(settings) if settings else None
     run_id = {"ckpt": str(ckpt), "ckpt_step": int(ck["step"]), "condition": condition, "replan": policy.replan,
               "ensemble": policy.ensemble, "noise": policy.noise, "sim": sim_overrides or None}

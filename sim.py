@@ -35,7 +35,8 @@ Design choices
   out-of-limit values are clipped and counted in `info["clipped"]`. A wrong shape or NaN/inf raises
   `ValueError` before anything is touched.
 - **State.** float32 [S] (S = 7) = 6 joint positions (rad) + gripper closure in [0 open, 1 closed] (finger travel /
-  42.5 mm), the same unit as the gripper command.
+  42.5 mm), the same unit as the gripper command; `grip_command_state` appends the command in force (S = 8),
+  `privileged_state` the hidden variable (last).
 - **Episodes.** Every episode is fixed by its seed (one local `np.random.Generator`); it terminates on the
   task's success or irrecoverable failure and truncates at the task's step limit. Reward is 1 on the
   success step.

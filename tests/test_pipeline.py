@@ -575,6 +575,7 @@ def test_shipped_checkpoint_loads_with_its_config_and_drives_the_cell(tmp_path):
     model, cfg, ck = foretac.load_checkpoint(pipeline.SHIPPED)
     assert cfg.model.variant == "foretac" and cfg.model.image_size == 64 and ck["optimizer"] is None
     assert json.loads(ck["extra"]["sim_config"])["pose_scale"] == 0.0 and ck["extra"]["expert"] == "tactile"
+    assert evaluate.trained_sim_settings(ck) == json.loads(ck["extra"]["sim_config"])
     policy = evaluate.Policy.from_loaded(model, cfg, ck, torch.device("cpu"))
     env = sim.Env("peg", image_size=64, config=sim.config_from(json.loads(ck["extra"]["sim_config"])))
     try:
@@ -587,6 +588,14 @@ def test_shipped_checkpoint_loads_with_its_config_and_drives_the_cell(tmp_path):
     finally:
         env.close()
     assert len(policy.forecasts) == 3  # queried at steps 0, 10, 20
+
+
+def test_trained_sim_settings_reads_what_the_checkpoint_stored():
+    """What `eval` builds the cell from (and `eval --env real` takes grip_command_state from)."""
+    stored = {"pose_scale": 0.0, "grip_command_state": True}
+    assert evaluate.trained_sim_settings({"extra": {"sim_config": json.dumps(stored)}}) == stored
+    for ck in ({}, {"extra": {}}, {"extra": {"sim_config": "null"}}, {"extra": {"sim_config": None}}):
+        assert evaluate.trained_sim_settings(ck) == {}
 
 
 class ChunkModel(torch.nn.Module):

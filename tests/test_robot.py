@@ -441,6 +441,7 @@ def test_realenv_grip_command_state_reports_the_command_as_sent(cell):
         obs = env.step(np.concatenate([home, [command]]))[0]
         sent = (urcap.reg["PRE"] - g.pos_open) / (g.pos_closed - g.pos_open)
         assert obs["state"][7] == pytest.approx(sent) and abs(sent - min(command, 1.0)) < 1 / 255
+    assert env.reset()[0]["state"][7] == 0.0  # the next episode starts opened again
     assert make().reset()[0]["state"].shape == (7,)  # off by default
 
 

@@ -650,14 +650,14 @@ def test_privileged_state_appends_the_scaled_hidden_variable(task):
 def test_grip_command_state_appends_the_command_in_force_and_changes_nothing_else():
     """S = 8: the last gripper command (clipped to [0, 1]), the start grip after reset; the 7 other entries
     and the physics are those of a cell without it. With privileged_state too, the hidden variable is last."""
-    on = sim.Env("chip", render=False, config=sim.SimConfig(grip_command_state=True, pose_scale=0.0))
-    off = sim.Env("chip", render=False, config=sim.SimConfig(pose_scale=0.0))
-    both = sim.Env("chip", render=False, config=sim.SimConfig(grip_command_state=True, privileged_state=True))
+    on = sim.Env("peg", render=False, config=sim.SimConfig(grip_command_state=True, pose_scale=0.0))
+    off = sim.Env("peg", render=False, config=sim.SimConfig(pose_scale=0.0))
+    both = sim.Env("peg", render=False, config=sim.SimConfig(grip_command_state=True, privileged_state=True))
     try:
         a, _ = on.reset(seed=3)
         b, _ = off.reset(seed=3)
         assert a["state"].shape == (8,) and b["state"].shape == (7,)
-        assert a["state"][7] == np.float32(on.task.start_grip)
+        assert on.task.start_grip > 0.5 and a["state"][7] == np.float32(on.task.start_grip)  # the peg is held
         q = np.asarray(b["state"][:6], dtype=np.float64)
         for g, want in ((0.6, 0.6), (1.7, 1.0), (-0.2, 0.0), (0.35, 0.35)):
             a = on.step(np.append(q, g))[0]
