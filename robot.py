@@ -417,9 +417,7 @@ class RealEnv:
         else:
             self.arm.servo(q_safe)
             if gripper is not None:
-                pos = self.gripper.move(gripper)
-                g = self.gripper.cfg
-                self._grip_cmd = (pos - g.pos_open) / (g.pos_closed - g.pos_open)  # as sent, on the POS grid
+                self._grip_cmd = self.gripper.pos_to_command(self.gripper.move(gripper))  # as sent, on the POS grid
         result = self._observe() if observe else None
         self.arm.wait_period(t0)
         return result

@@ -442,11 +442,13 @@ class Gripper:
             self._last_pos = pos
         return pos
 
+    def pos_to_command(self, pos: int) -> float:
+        """POS register -> [0 open, 1 closed] (unclipped), the inverse of `command_to_pos`."""
+        return (pos - self.cfg.pos_open) / (self.cfg.pos_closed - self.cfg.pos_open)
+
     def opening(self) -> float:
         """Measured opening, normalized like the simulator's state (0 open .. 1 closed)."""
-        pos = self.get("POS")
-        c = (pos - self.cfg.pos_open) / (self.cfg.pos_closed - self.cfg.pos_open)
-        return min(max(c, 0.0), 1.0)
+        return min(max(self.pos_to_command(self.get("POS")), 0.0), 1.0)
 
     def status(self) -> dict[str, int]:
         """Registers worth printing: STA, OBJ, FLT, POS."""
