@@ -124,6 +124,10 @@ class ModelConfig:
     delta_gripper: bool = False  # with delta_actions, the gripper command too, relative to the measured
     #   closure (the same unit): a held grip is then its squeeze, 1 N per pad per 0.024, which the
     #   normalization spreads over ~2-3x more of [-1, 1] than the absolute command's 0..1
+    delta_gripper_ref: Literal["closure", "command"] = "closure"  # with delta_gripper, what the gripper
+    #   command is relative to: the measured closure (state dim 6), or the command in force (state dim 7,
+    #   data collected with `sim.SimConfig.grip_command_state`, S = 8): holding a grip is then a change
+    #   of 0 and a squeeze 1.5x harder a change proportional to the squeeze, whatever the chip
     action_frame: Literal["joint", "tcp"] = "joint"  # with delta_actions, what the six arm dims of a chunk
     #   are: joint targets relative to the joints at t ("joint"), or the TCP pose relative to the TCP at t
     #   ("tcp": translation in the base frame, rotation vector in the tool frame, `data.to_tcp_delta`),
@@ -183,6 +187,14 @@ class ModelConfig:
             bad.append("variant 'act' trains from scratch; LoRA (lora_rank > 0) applies to the VLA family only")
         if self.delta_gripper and not self.delta_actions:
             bad.append("delta_gripper needs delta_actions (set model.delta_actions=true)")
+        if self.delta_gripper_ref not in ("closure", "command"):
+            bad.append(f"delta_gripper_ref {self.delta_gripper_ref!r} must be 'closure' or 'command'")
+        elif self.delta_gripper_ref == "command" and not self.delta_gripper:
+            bad.append("delta_gripper_ref 'command' needs delta_gripper (set model.delta_gripper=true)")
+        elif self.delta_gripper_ref == "command" and self.state_dim < JOINTS + 2:
+            bad.append(f"delta_gripper_ref 'command' reads the gripper command from state dim {JOINTS + 1}, so it "
+                       f"needs state_dim >= {JOINTS + 2} (data collected with grip_command_state=true), got "
+                       f"{self.state_dim}")
         if self.action_frame not in ("joint", "tcp"):
             bad.append(f"action_frame {self.action_frame!r} must be 'joint' or 'tcp'")
         elif self.action_frame == "tcp" and not self.delta_actions:
@@ -198,6 +210,11 @@ class ModelConfig:
     def delta_dims(self) -> int:
         """How many leading action dims a chunk holds relative to the state: 0, the joints, or joints + gripper."""
         return (JOINTS + int(self.delta_gripper)) if self.delta_actions else 0
+
+    @property
+    def gripper_ref(self) -> int:
+        """The state dim a relative gripper command is taken from: the closure (JOINTS) or the command (JOINTS + 1)."""
+        return JOINTS + int(self.delta_gripper_ref == "command")
 
     # Which pieces a variant has; one place, read by the model and the tests.
     @property

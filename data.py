@@ -370,29 +370,37 @@ class Normalizer:
         return cls(**vals, clip=float(d.get("clip", 1.5)), min_range=float(d.get("min_range", 1e-6)))
 
 
-def to_delta(chunk: Any, state: Any, dims: int) -> Any:
-    """Action chunks [..., H, A] with the first `dims` dims taken relative to the state at t [..., S].
+def delta_reference(dims: int, gripper_ref: int = JOINTS) -> list[int]:
+    """State indices that the first `dims` action dims are taken relative to: action dim i < JOINTS to
+    state dim i (the joints), the gripper dim (JOINTS) to state dim `gripper_ref`: the measured closure
+    (JOINTS, the default) or the command in force (JOINTS + 1, `sim.SimConfig.grip_command_state`)."""
+    return list(range(min(dims, JOINTS))) + ([gripper_ref] if dims > JOINTS else [])
+
+
+def to_delta(chunk: Any, state: Any, dims: int, gripper_ref: int = JOINTS) -> Any:
+    """Action chunks [..., H, A] with the first `dims` dims taken relative to the state at t [..., S]
+    (the gripper dim to state dim `gripper_ref`, `delta_reference`).
 
     numpy arrays or torch tensors (both of one kind); returns a new array, the inputs are not modified.
     """
     out = chunk.clone() if hasattr(chunk, "clone") else chunk.copy()
-    out[..., :dims] -= state[..., None, :dims]
+    out[..., :dims] -= state[..., None, delta_reference(dims, gripper_ref)]
     return out
 
 
-def from_delta(chunk: Any, state: Any, dims: int) -> Any:
+def from_delta(chunk: Any, state: Any, dims: int, gripper_ref: int = JOINTS) -> Any:
     """Inverse of `to_delta`: the state at t [..., S] added back to the first `dims` dims of [..., H, A]."""
     out = chunk.clone() if hasattr(chunk, "clone") else chunk.copy()
-    out[..., :dims] += state[..., None, :dims]
+    out[..., :dims] += state[..., None, delta_reference(dims, gripper_ref)]
     return out
 
 
-def to_tcp_delta(chunk: np.ndarray, state: np.ndarray, gripper: bool = False) -> np.ndarray:
+def to_tcp_delta(chunk: np.ndarray, state: np.ndarray, gripper: bool = False, gripper_ref: int = JOINTS) -> np.ndarray:
     """Joint-target chunks [..., H, A] -> the same chunks in the TCP frame of the state at t [..., S]:
 
         dims 0-2   p(a_{t+k}) − p(s_t)             TCP translation, m, base frame
         dims 3-5   log(R(s_t)ᵀ · R(a_{t+k}))        tool rotation as a rotation vector, rad, tool frame
-        dim  6     the gripper command (minus the measured closure at t with `gripper`)
+        dim  6     the gripper command (minus state dim `gripper_ref` at t with `gripper`)
 
     A pure turn of the tool about its axis (the cap) is then one dim, (0, 0, 0, 0, 0, ±θ), and a
     straight pull-up another, where in joint space both are coordinated moves of several joints.
@@ -407,11 +415,12 @@ def to_tcp_delta(chunk: np.ndarray, state: np.ndarray, gripper: bool = False) ->
     out[..., :3] = p_a - p_s[..., None, :]
     out[..., 3:JOINTS] = kinematics.rotvec(np.swapaxes(R_s, -1, -2)[..., None, :, :] @ R_a)
     if gripper:
-        out[..., JOINTS] -= np.asarray(state)[..., None, JOINTS]
+        out[..., JOINTS] -= np.asarray(state)[..., None, gripper_ref]
     return out.astype(chunk.dtype)
 
 
-def from_tcp_delta(chunk: np.ndarray, state: np.ndarray, gripper: bool = False, steps: int | None = None) -> np.ndarray:
+def from_tcp_delta(chunk: np.ndarray, state: np.ndarray, gripper: bool = False, steps: int | None = None,
+                   gripper_ref: int = JOINTS) -> np.ndarray:
     """Inverse of `to_tcp_delta` for one chunk [H, A] and the state at t [S]: joint targets [steps, A].
 
     Each step's TCP pose goes through `kinematics.ur_ik`, seeded by the previous step's solution (the
@@ -428,29 +437,31 @@ def from_tcp_delta(chunk: np.ndarray, state: np.ndarray, gripper: bool = False, 
         q = kinematics.ur_ik(p_s + chunk[k, :3], R[k], q)
         out[k, :JOINTS] = q
     if gripper:
-        out[:, JOINTS] += state[JOINTS]
+        out[:, JOINTS] += state[gripper_ref]
     return out
 
 
-def chunk_to_model(chunk: np.ndarray, state: np.ndarray, delta_dims: int, frame: str = "joint") -> np.ndarray:
+def chunk_to_model(chunk: np.ndarray, state: np.ndarray, delta_dims: int, frame: str = "joint",
+                   gripper_ref: int = JOINTS) -> np.ndarray:
     """Raw chunks [..., H, A] (joint targets, gripper) -> what the model predicts, before normalization:
-    unchanged, `to_delta` (frame "joint", delta_dims > 0) or `to_tcp_delta` (frame "tcp")."""
+    unchanged, `to_delta` (frame "joint", delta_dims > 0) or `to_tcp_delta` (frame "tcp"); a relative
+    gripper (delta_dims > JOINTS) is taken relative to state dim `gripper_ref`."""
     if frame == "tcp":
-        return to_tcp_delta(chunk, state, gripper=delta_dims > JOINTS)
-    return to_delta(chunk, state, delta_dims) if delta_dims else chunk
+        return to_tcp_delta(chunk, state, gripper=delta_dims > JOINTS, gripper_ref=gripper_ref)
+    return to_delta(chunk, state, delta_dims, gripper_ref) if delta_dims else chunk
 
 
 def chunk_from_model(chunk: np.ndarray, state: np.ndarray, delta_dims: int, frame: str = "joint",
-                     steps: int | None = None) -> np.ndarray:
+                     steps: int | None = None, gripper_ref: int = JOINTS) -> np.ndarray:
     """Inverse of `chunk_to_model` for one chunk [H, A] and the state at t [S] -> joint targets
     [steps or H, A]. The joint frame converts every step whatever `steps` is (it costs nothing)."""
     if frame == "tcp":
-        return from_tcp_delta(chunk, state, gripper=delta_dims > JOINTS, steps=steps)
-    return from_delta(chunk, state, delta_dims) if delta_dims else chunk
+        return from_tcp_delta(chunk, state, gripper=delta_dims > JOINTS, steps=steps, gripper_ref=gripper_ref)
+    return from_delta(chunk, state, delta_dims, gripper_ref) if delta_dims else chunk
 
 
 def delta_chunk_stats(files: Sequence[str | os.PathLike], horizon: int, delta_dims: int, per_step: bool = False,
-                      frame: str = "joint", **kw: Any) -> Normalizer:
+                      frame: str = "joint", gripper_ref: int = JOINTS, **kw: Any) -> Normalizer:
     """Normalizer for delta actions: state statistics as usual, action statistics over every chunk
     a_{t..t+H-1} as the model predicts it (`chunk_to_model`: relative to the state at t):
     per action dim over all H steps [A], or with `per_step` per chunk step and dim [H, A]."""
@@ -461,7 +472,7 @@ def delta_chunk_stats(files: Sequence[str | os.PathLike], horizon: int, delta_di
     for e in eps:
         T = len(e["state"])
         _, _, act, _ = window_indices(T, np.arange(T), 1, (0,), horizon)  # act [T, H]
-        a = chunk_to_model(e["actions"][act], e["state"], delta_dims, frame)  # [T, H, A]
+        a = chunk_to_model(e["actions"][act], e["state"], delta_dims, frame, gripper_ref)  # [T, H, A]
         chunks.append(a if per_step else a.reshape(-1, a.shape[-1]))  # [T, H, A] or [T * H, A]
     return Normalizer.fit(np.concatenate([e["state"] for e in eps]), np.concatenate(chunks), **kw)
 
@@ -623,17 +634,18 @@ class EpisodeDataset:
 
     def __init__(self, files: Sequence[str | os.PathLike], normalizer: Normalizer, horizon: int = 20,
                  history: int = 10, offsets: Sequence[int] = (5, 10, 15, 20), cache_dir: str | os.PathLike | None = None,
-                 delta_dims: int = 0, action_frame: str = "joint"):
+                 delta_dims: int = 0, action_frame: str = "joint", gripper_ref: int = JOINTS):
         """`delta_dims` > 0: the first `delta_dims` action dims of every chunk are made relative to the
         state at t (openpi's delta actions for joints, `to_delta`) before normalization; with
-        `action_frame` "tcp" the joints become the TCP pose relative to the TCP at t (`to_tcp_delta`).
+        `action_frame` "tcp" the joints become the TCP pose relative to the TCP at t (`to_tcp_delta`); a
+        relative gripper (`delta_dims` > JOINTS) is taken relative to state dim `gripper_ref`.
         `normalizer` must then hold statistics of such chunks (`delta_chunk_stats`)."""
         self._fd, self._fd_pid = None, None  # image cache file, opened lazily by each process
         if action_frame not in ("joint", "tcp"):
             raise ValueError(f"action_frame {action_frame!r} must be 'joint' or 'tcp'")
         if action_frame == "tcp" and not delta_dims:
             raise ValueError("action_frame 'tcp' predicts poses relative to the TCP at t: it needs delta_dims > 0")
-        self.delta_dims, self.action_frame = int(delta_dims), action_frame
+        self.delta_dims, self.action_frame, self.gripper_ref = int(delta_dims), action_frame, int(gripper_ref)
         files = [Path(f) for f in files]
         if not files:
             raise UserError("the dataset has no episode files; collect demonstrations first.")
@@ -653,6 +665,10 @@ class EpisodeDataset:
             raise UserError(f"the episodes have state/action sizes {state.shape[1]}/{actions.shape[1]} but the "
                             f"normalization statistics {normalizer.state_dim}/{normalizer.action_dim}; "
                             f"use statistics of the same dataset.")
+        if self.delta_dims > JOINTS and not 0 <= self.gripper_ref < state.shape[1]:
+            raise UserError(f"the gripper action is to be relative to state dim {self.gripper_ref}, but the episodes' "
+                            f"state has {state.shape[1]} dims; collect with the gripper command in the state "
+                            f"(--sim-set grip_command_state=true) or take the gripper relative to the closure.")
         if normalizer.per_step and (not self.delta_dims or normalizer.action_q01.shape[0] != horizon):
             raise UserError(f"per-step action statistics (shape {list(normalizer.action_q01.shape)}) need delta "
                             f"actions and a horizon of {normalizer.action_q01.shape[0]}; use statistics made for "
@@ -735,7 +751,7 @@ class EpisodeDataset:
         if not self.delta_dims:
             return self.actions[act_rows]
         a = chunk_to_model(self._raw_actions[act_rows], self._raw_state[rows], self.delta_dims,
-                           self.action_frame)  # [B, H, A]
+                           self.action_frame, self.gripper_ref)  # [B, H, A]
         return self.normalizer.normalize_actions(a).astype(np.float32)
 
     def close(self) -> None:

@@ -112,7 +112,7 @@ class Policy:
             chunk = self.normalizer.unnormalize_actions(a[0].cpu().numpy())  # [H, A] as the model predicts
             c = self.model.cfg  # relative to the state (joints or TCP) -> joint targets; IK only for executed steps
             chunk = data.chunk_from_model(chunk, np.asarray(obs["state"], np.float64), c.delta_dims, c.action_frame,
-                                          steps=None if self.ensemble > 0 else self.replan)
+                                          steps=None if self.ensemble > 0 else self.replan, gripper_ref=c.gripper_ref)
             self.chunks.append((self.t, chunk))
         while self.t - self.chunks[0][0] >= len(self.chunks[0][1]):  # chunks that end before t
             self.chunks.popleft()

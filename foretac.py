@@ -39,7 +39,8 @@ Design choices and deviations from the paper (each repeated where it is implemen
   adapters loads into a model with them.
 - With `delta_actions` (default) the six joint targets of a chunk are predicted relative to the current
   joints (openpi's delta actions; the paper does not say), with `delta_gripper` the gripper command
-  too, relative to the measured closure (`ModelConfig.delta_dims`); `data.to_delta` and
+  too, relative to the measured closure or to the command in force (`ModelConfig.delta_dims`,
+  `delta_gripper_ref`); `data.to_delta` and
   `data.from_delta` convert (`evaluate.Policy` adds the state back). With `action_frame: tcp` the six
   arm dims are the TCP pose relative to the TCP at t instead, and the rollout solves IK for the
   joint targets (`data.to_tcp_delta` / `from_tcp_delta`).

@@ -45,11 +45,11 @@ def make_dataset(files: Sequence[str | os.PathLike], model_cfg: ModelConfig, nor
     delta_dims, frame = model_cfg.delta_dims, model_cfg.action_frame
     if normalizer is None:
         normalizer = (data.delta_chunk_stats(files, model_cfg.horizon, delta_dims, model_cfg.action_norm == "step",
-                                             frame=frame)
+                                             frame=frame, gripper_ref=model_cfg.gripper_ref)
                       if delta_dims else data.Normalizer.from_episodes(files))
     return data.EpisodeDataset(files, normalizer, model_cfg.horizon, model_cfg.tactile_history,
                                model_cfg.forecast_offsets, cache_dir=cache_dir, delta_dims=delta_dims,
-                               action_frame=frame)
+                               action_frame=frame, gripper_ref=model_cfg.gripper_ref)
 
 
 def only_tasks(meta: dict, tasks: Sequence[str]) -> dict:
@@ -222,6 +222,10 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
 
     meta = data.read_metadata(data_dir)
     data.check_metadata(meta, image_size=m.image_size, n_cams=m.n_cams, state_dim=m.state_dim, action_dim=m.action_dim)
+    if m.delta_gripper and m.delta_gripper_ref == "command" and not (meta.get("sim_config") or {}).get("grip_command_state"):
+        raise UserError(f"model.delta_gripper_ref=command takes the gripper relative to the command in the state, but "
+                        f"dataset '{data_dir}' was not collected with it; collect with --sim-set grip_command_state=true "
+                        f"or set model.delta_gripper_ref=closure.")
     meta = only_tasks(meta, tc.tasks)
     train_files, val_files = data.split_episodes(meta, tc.val_fraction, tc.seed)
 

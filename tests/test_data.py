@@ -247,6 +247,12 @@ def test_to_delta_and_from_delta_are_inverse_and_leave_their_inputs_alone():
     assert torch.equal(bt, torch.from_numpy(back)) and torch.equal(dt, torch.from_numpy(d))
     same = data.to_delta(chunk, state, 0)
     assert np.array_equal(same, chunk) and not np.shares_memory(same, chunk)
+    s8 = np.concatenate([state, state[:, :1] + 5], 1)  # [B, 8]: the gripper command in force last
+    d8 = data.to_delta(chunk, s8, 7, gripper_ref=7)
+    assert np.array_equal(d8[..., :6], data.to_delta(chunk, state, 6)[..., :6])
+    assert np.array_equal(d8[..., 6], chunk[..., 6] - s8[:, None, 7])
+    np.testing.assert_allclose(data.from_delta(d8, s8, 7, gripper_ref=7), chunk, atol=1e-6)
+    assert torch.equal(data.to_delta(ct, torch.from_numpy(s8), 7, gripper_ref=7), torch.from_numpy(d8))
 
 
 def _teacher_chunk(q0: np.ndarray, moves: list[tuple[np.ndarray, float]]) -> np.ndarray:
@@ -288,6 +294,10 @@ def test_tcp_delta_of_a_turn_and_a_pull_up_and_back_to_joints():
     np.testing.assert_allclose(data.from_tcp_delta(d, state, steps=3), chunk[:3], atol=1e-6)
     dg = data.to_tcp_delta(chunk, state, gripper=True)
     np.testing.assert_allclose(data.from_tcp_delta(dg, state, gripper=True), chunk, atol=1e-6)
+    s8 = np.append(state, 0.9).astype(np.float32)  # S = 8: the gripper command in force last
+    d8 = data.chunk_to_model(chunk, s8, 7, "tcp", gripper_ref=7)
+    np.testing.assert_allclose(d8[:, 6], chunk[:, 6] - 0.9, atol=1e-7)
+    np.testing.assert_allclose(data.chunk_from_model(d8, s8, 7, "tcp", gripper_ref=7), chunk, atol=1e-6)
     # batched: one chunk per state, the same numbers as one at a time
     both = data.to_tcp_delta(np.stack([chunk, chunk[::-1]]), np.stack([state, np.append(chunk[9, :6], 0.1)]))
     np.testing.assert_allclose(both[0], d, atol=1e-9)

@@ -282,6 +282,52 @@ def test_tcp_frame_round_trip_through_dataset_and_policy(dataset, tmp_path, monk
     np.testing.assert_allclose(p1 - p0, sent[1, :3], atol=1e-6)  # the TCP goes where the chunk says
 
 
+def test_gripper_relative_to_the_command_round_trips_and_needs_the_command_in_the_data(dataset, tmp_path, monkeypatch):
+    """delta_gripper_ref=command: the gripper dim of every chunk is the command minus the command in force
+    (state dim 7), the policy adds that back, and data or a config without the command is refused."""
+    d8 = synthetic.make_dataset(tmp_path / "d8", episodes_per_task=3, steps=30, grip_command=True)
+    files = data.metadata_files(data.read_metadata(d8))
+    sets = ("model.delta_actions=true", "model.delta_gripper=true", "model.delta_gripper_ref=command",
+            "model.state_dim=8", "model.action_norm=step")
+    cfg = smoke_cfg(*sets)
+    assert cfg.model.gripper_ref == 7 and smoke_cfg("model.delta_gripper=true").model.gripper_ref == 6
+    H = cfg.model.horizon
+    ds = train.make_dataset(files, cfg.model, cache_dir=tmp_path / "c")
+    rows = np.array([0, 14, 16, 29, 47])
+    raw = ds.normalizer.unnormalize_actions(ds.get_batch(rows)["actions"].numpy())  # [B, H, A]
+    ep, t = ds.locate(rows)
+    for i, (e, tt) in enumerate(zip(ep, t)):
+        epd = data.load_episode(files[e])
+        want = epd["actions"][np.minimum(np.arange(tt, tt + H), len(epd["state"]) - 1)].copy()
+        want[:, :6] -= epd["state"][tt, :6]
+        want[:, 6] -= epd["state"][tt, 7]  # the command in force, not the closure (state dim 6)
+        assert np.allclose(raw[i], want, atol=1e-4)
+    held = ds.normalizer.unnormalize_actions(ds.get_batch(np.array([20]))["actions"].numpy())[0, :, 6]
+    assert np.allclose(held, 0.0, atol=1e-4)  # a held grip (the closed half of the episode) is a change of 0
+    ds.close()
+    train.train(d8, tmp_path / "r", smoke_cfg("train.steps=2", *sets), progress=False)
+    policy = evaluate.Policy.from_checkpoint(tmp_path / "r" / "last.pt", torch.device("cpu"), replan=2)
+    zero = torch.from_numpy(policy.normalizer.normalize_actions(np.zeros((1, H, 7), np.float32)))
+    monkeypatch.setattr(policy.model, "sample_with_forecast", lambda batch, generator=None: (zero, None))
+    q = np.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.2, 0.83], np.float32)  # closure 0.2, command 0.83
+    a = policy.act({"images": np.zeros((2, 3, 32, 32), np.uint8), "state": q,
+                    "tactile": np.zeros((2, 7, 4), np.float32), "instruction": "x"})
+    assert np.allclose(a[:6], q[:6], atol=1e-4) and np.isclose(a[6], 0.83, atol=1e-4)
+    # refused: S = 8 data that does not say its eighth dim is the command; S = 7 data; a config without it
+    meta = data.read_metadata(d8)
+    data.write_metadata(d8, {**meta, "sim_config": None})
+    with pytest.raises(UserError, match="grip_command_state=true"):
+        train.train(d8, tmp_path / "n", smoke_cfg("train.steps=2", *sets), progress=False)
+    with pytest.raises(UserError, match="state_dim=7"):
+        train.train(dataset, tmp_path / "m", smoke_cfg("train.steps=2", *sets), progress=False)
+    with pytest.raises(UserError, match="state_dim >= 8"):
+        smoke_cfg("model.delta_gripper=true", "model.delta_gripper_ref=command")
+    with pytest.raises(UserError, match="needs delta_gripper"):
+        smoke_cfg("model.state_dim=8", "model.delta_gripper_ref=command")
+    with pytest.raises(UserError, match="'closure', 'command'"):
+        smoke_cfg("model.delta_gripper_ref=force")
+
+
 def test_delta_gripper_needs_delta_actions():
     with pytest.raises(UserError, match="delta_gripper needs delta_actions"):
         smoke_cfg("model.delta_actions=false", "model.delta_gripper=true")
