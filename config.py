@@ -193,8 +193,8 @@ class ModelConfig:
             bad.append("delta_gripper_ref 'command' needs delta_gripper (set model.delta_gripper=true)")
         elif self.delta_gripper_ref == "command" and self.state_dim < JOINTS + 2:
             bad.append(f"delta_gripper_ref 'command' reads the gripper command from state dim {JOINTS + 1}, so it "
-                       f"needs state_dim >= {JOINTS + 2} (data collected with grip_command_state=true), got "
-                       f"{self.state_dim}")
+                       f"needs state_dim >= {JOINTS + 2}, got {self.state_dim} (set model.state_dim=8 and collect "
+                       f"with --sim-set grip_command_state=true)")
         if self.action_frame not in ("joint", "tcp"):
             bad.append(f"action_frame {self.action_frame!r} must be 'joint' or 'tcp'")
         elif self.action_frame == "tcp" and not self.delta_actions:

@@ -668,7 +668,7 @@ class EpisodeDataset:
         if self.delta_dims > JOINTS and not 0 <= self.gripper_ref < state.shape[1]:
             raise UserError(f"the gripper action is to be relative to state dim {self.gripper_ref}, but the episodes' "
                             f"state has {state.shape[1]} dims; collect with the gripper command in the state "
-                            f"(--sim-set grip_command_state=true) or take the gripper relative to the closure.")
+                            f"(--sim-set grip_command_state=true) or set model.delta_gripper_ref=closure.")
         if normalizer.per_step and (not self.delta_dims or normalizer.action_q01.shape[0] != horizon):
             raise UserError(f"per-step action statistics (shape {list(normalizer.action_q01.shape)}) need delta "
                             f"actions and a horizon of {normalizer.action_q01.shape[0]}; use statistics made for "

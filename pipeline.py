@@ -24,7 +24,7 @@ import foretac
 import sim
 import synthetic
 import train
-from common import TASKS, output_dir
+from common import JOINTS, TASKS, output_dir
 from config import load_config
 
 
@@ -136,7 +136,8 @@ def speed(config: str | Path, device: str = "auto", steps: int = 30, latency_cal
     with tempfile.TemporaryDirectory() as tmp:
         if data_dir is None:
             data_dir = synthetic.make_dataset(Path(tmp) / "demos", episodes_per_task=8, steps=300,
-                                              image_size=m.image_size, tasks=TASKS[:1])
+                                              image_size=m.image_size, tasks=TASKS[:1],
+                                              grip_command=m.state_dim > JOINTS + 1)
         ds = train.make_dataset(data.metadata_files(data.read_metadata(data_dir)), m, cache_dir=Path(tmp) / "cache")
         it = data.BatchSampler(len(ds), B, 0).iter_from(0)
         load = timed(lambda: ds.get_batch(next(it)), steps)

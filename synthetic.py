@@ -26,7 +26,8 @@ def make_dataset(folder: str | Path, episodes_per_task: int = 2, steps: int = 40
     Episode e of task i has seed 1000·i + e; its state is a sine per joint plus a gripper that closes
     halfway, its action at t is the state at t+1, and its pads read noise until halfway, then +0.5.
     `grip_command`: the state also ends with the gripper command in force (the action at t-1, 0 at
-    t = 0; S = 8) and meta.json says so, as `collect --sim-set grip_command_state=true` writes.
+    t = 0; S = 8), the closure stops at 0.6x it, and meta.json says so, as `collect --sim-set
+    grip_command_state=true` writes.
     """
     rng = np.random.default_rng(seed)
     folder = Path(folder)
@@ -37,8 +38,9 @@ def make_dataset(folder: str | Path, episodes_per_task: int = 2, steps: int = 40
             state = np.concatenate([np.sin(0.05 * t + np.arange(6) + e), (t > steps / 2).astype(np.float32)], 1)  # [T, S]
             actions = np.roll(state, -1, axis=0)  # [T, A]
             actions[-1] = state[-1]
-            if grip_command:
+            if grip_command:  # the fingers stop at the object short of the command: closure 0.6 x command
                 state = np.concatenate([state, np.concatenate([[0.0], actions[:-1, 6]])[:, None]], 1)  # [T, 8]
+                state[:, 6] *= 0.6
             tactile = np.clip(rng.random((steps, 2, 7, 4), dtype=np.float32) * 0.1
                               + (t[:, :, None, None] > steps / 2) * 0.5, 0, 1)  # [T, F, 7, 4]
             images = rng.integers(0, 256, (steps, 2, 3, image_size, image_size), dtype=np.uint8)  # [T, V, C, Hi, Wi]

@@ -45,9 +45,10 @@ Design choices
   as in DART, so demonstrations show recoveries and never the detour itself). `oracle` reads the
   hidden variable; `nominal` assumes the nominal value (hole where drawn, 80 g chip, 3/4 turn, 1000 N/m board);
   `tactile` gets it from the pads: slides the peg toward the weaker pad while the chamfer pushes, raises
-  the grip 1.5x each time a quick 12 mm lift test shows slip (and carries at the squeeze that passed), turns the cap a quarter at a time and tests
-  whether a pull slides the pads (each later quarter turn made on the way back down), and measures the
-  board's force-vs-depth slope on contact, then holds the press force with integral control on the imbalance. Whatever `tactile` decides rests on the
+  the grip 1.5x each time a quick 12 mm lift test shows slip (and carries at the squeeze that passed),
+  turns the cap a quarter at a time and tests whether a pull slides the pads (each later quarter turn
+  made on the way back down), and measures the board's force-vs-depth slope on contact, then holds the
+  press force with integral control on the imbalance. Whatever `tactile` decides rests on the
   observations (object poses, joints, pads), never on the hidden variable; it does keep memory of earlier
   readings (the imbalance before a descent, the slope it measured, the force it reached, the turns so far).
 - **Failures.** `Task.failure()` says why an unsuccessful episode failed, one of the task's `FAILURES`;

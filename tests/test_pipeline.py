@@ -305,6 +305,10 @@ def test_gripper_relative_to_the_command_round_trips_and_needs_the_command_in_th
     held = ds.normalizer.unnormalize_actions(ds.get_batch(np.array([20]))["actions"].numpy())[0, :, 6]
     assert np.allclose(held, 0.0, atol=1e-4)  # a held grip (the closed half of the episode) is a change of 0
     ds.close()
+    closure = train.make_dataset(files, smoke_cfg(*sets, "model.delta_gripper_ref=closure").model, cache_dir=tmp_path / "c")
+    held = closure.normalizer.unnormalize_actions(closure.get_batch(np.array([20]))["actions"].numpy())[0, :, 6]
+    assert np.allclose(held, 0.4, atol=1e-3)  # relative to the closure the same grip is its squeeze, 1 - 0.6
+    closure.close()
     train.train(d8, tmp_path / "r", smoke_cfg("train.steps=2", *sets), progress=False)
     policy = evaluate.Policy.from_checkpoint(tmp_path / "r" / "last.pt", torch.device("cpu"), replan=2)
     zero = torch.from_numpy(policy.normalizer.normalize_actions(np.zeros((1, H, 7), np.float32)))

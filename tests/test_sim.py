@@ -623,13 +623,14 @@ def test_chip_teacher_squeezes_harder_only_after_a_slip_test_and_carries_at_that
         obs, _ = env.reset(seed=0)
         assert 0.1 < env.task.hidden["mass"] < 0.13  # 117 g: three times the first squeeze's holding force
         expert.reset()
-        trace, done = [], False  # (TCP z, gripper command) at each step
+        trace, done = [], False  # (TCP z, gripper command, pad length in contact) at each step
         while not done:
             obs, _, term, trunc, info = env.step(expert.act(obs))
-            trace.append((float(expert.tcp[2]), float(expert.grip)))
+            rows = obs["tactile"].sum((0, 2))  # [7]
+            trace.append((float(expert.tcp[2]), float(expert.grip), float((rows / max(rows.max(), 1e-6)).sum())))
             done = term or trunc
         assert info["success"], info
-        z, grip = np.array(trace).T
+        z, grip, length = np.array(trace).T
         z_grasp = env.task.GRASP_Z + cfg.pad_size[1] / 2
         grasped = int(np.argmax(np.abs(z - z_grasp) < 1e-6))  # down at the chip, squeezing it the first time
         tested = grasped + int(np.argmax(z[grasped:] > z_grasp + 0.005))  # the first slip test's lift
@@ -639,6 +640,8 @@ def test_chip_teacher_squeezes_harder_only_after_a_slip_test_and_carries_at_that
         for r in rises:  # ... after a slip: each squeeze is followed by lowering back for the next test
             nxt = r + int(np.argmax(np.abs(z[r:] - z_grasp - 0.012) > 1e-6))
             assert z[nxt] < z[r], f"the grip rose at step {r} and the teacher then lifted instead of testing again"
+            start = np.flatnonzero(np.abs(z[:r] - z_grasp) < 1e-6)[-1]  # the test's lift began here
+            assert length[start] - length[start:r].min() >= 0.3, f"the grip rose at step {r} without a slip"
         carry = tested + int(np.argmax(z[tested:] > z_grasp + 0.02))  # the lift that carries the chip away
         release = carry + int(np.argmax(grip[carry:] < grip[carry] - 0.1))
         assert release > carry + 50 and np.all(grip[carry:release] == grip[carry])  # held as tested
