@@ -654,7 +654,7 @@ class ChunkModel(torch.nn.Module):
     def __init__(self, horizon: int = 6, history: int = 2):
         super().__init__()
         self.cfg = type("Cfg", (), {"horizon": horizon, "tactile_history": history, "delta_actions": False,
-                                    "delta_dims": 0, "action_frame": "joint"})()
+                                    "delta_dims": 0, "action_frame": "joint", "gripper_ref": 6})()
         self.queries = 0
 
     def sample_with_forecast(self, batch, generator=None):
