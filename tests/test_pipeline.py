@@ -324,21 +324,19 @@ def test_gripper_relative_to_the_command_round_trips_and_needs_the_command_in_th
         train.train(d8, tmp_path / "n", smoke_cfg("train.steps=2", *sets), progress=False)
     with pytest.raises(UserError, match="state_dim=7"):
         train.train(dataset, tmp_path / "m", smoke_cfg("train.steps=2", *sets), progress=False)
-    with pytest.raises(UserError, match="state_dim >= 8"):
-        smoke_cfg("model.delta_gripper=true", "model.delta_gripper_ref=command")
-    with pytest.raises(UserError, match="needs delta_gripper"):
-        smoke_cfg("model.state_dim=8", "model.delta_gripper_ref=command")
-    with pytest.raises(UserError, match="'closure', 'command'"):
-        smoke_cfg("model.delta_gripper_ref=force")
 
 
-def test_delta_gripper_needs_delta_actions():
-    with pytest.raises(UserError, match="delta_gripper needs delta_actions"):
-        smoke_cfg("model.delta_actions=false", "model.delta_gripper=true")
-    with pytest.raises(UserError, match="action_frame 'tcp' .* needs delta_actions"):
-        smoke_cfg("model.delta_actions=false", "model.action_frame=tcp")
-    with pytest.raises(UserError, match="'model.action_frame' is 'base'; allowed values are 'joint', 'tcp'"):
-        smoke_cfg("model.action_frame=base")
+@pytest.mark.parametrize("sets, why", [
+    (("model.delta_actions=false", "model.delta_gripper=true"), "delta_gripper needs delta_actions"),
+    (("model.delta_actions=false", "model.action_frame=tcp"), "action_frame 'tcp' .* needs delta_actions"),
+    (("model.action_frame=base",), "'model.action_frame' is 'base'; allowed values are 'joint', 'tcp'"),
+    (("model.delta_gripper=true", "model.delta_gripper_ref=command"), "state_dim >= 8"),
+    (("model.state_dim=8", "model.delta_gripper_ref=command"), "needs delta_gripper"),
+    (("model.delta_gripper_ref=force",), "'closure', 'command'"),
+])
+def test_action_options_refuse_combinations_that_cannot_work(sets, why):
+    with pytest.raises(UserError, match=why):
+        smoke_cfg(*sets)
 
 
 def test_make_dataset_statistics_follow_the_model(dataset, tmp_path):
