@@ -317,7 +317,7 @@ def test_gripper_relative_to_the_command_round_trips_and_needs_the_command_in_th
     a = policy.act({"images": np.zeros((2, 3, 32, 32), np.uint8), "state": q,
                     "tactile": np.zeros((2, 7, 4), np.float32), "instruction": "x"})
     assert np.allclose(a[:6], q[:6], atol=1e-4) and np.isclose(a[6], 0.83, atol=1e-4)
-    # refused: S = 8 data that does not say its eighth dim is the command; S = 7 data; a config without it
+    # refused: S = 8 data that does not say its eighth dim is the command, and S = 7 data
     meta = data.read_metadata(d8)
     data.write_metadata(d8, {**meta, "sim_config": None})
     with pytest.raises(UserError, match="grip_command_state=true"):
