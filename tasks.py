@@ -45,10 +45,9 @@ Design choices
   as in DART, so demonstrations show recoveries and never the detour itself). `oracle` reads the
   hidden variable; `nominal` assumes the nominal value (hole where drawn, 80 g chip, 3/4 turn, 1000 N/m board);
   `tactile` gets it from the pads: slides the peg toward the weaker pad while the chamfer pushes, raises
-  the grip 1.5x each time a quick 12 mm lift test shows slip (and carries at the squeeze that passed),
-  turns the cap a quarter at a time and tests whether a pull slides the pads (each later quarter turn
-  made on the way back down), and measures the board's force-vs-depth slope on contact, then holds the
-  press force with integral control on the imbalance. Whatever `tactile` decides rests on the
+  the grip 1.5x each time a 12 mm lift test shows slip, turns the cap a quarter at a time and tests
+  whether a pull slides the pads (each later quarter turn made on the way back down), and measures the
+  board's force-vs-depth slope on contact, then holds the press force with integral control on the imbalance. Whatever `tactile` decides rests on the
   observations (object poses, joints, pads), never on the hidden variable; it does keep memory of earlier
   readings (the imbalance before a descent, the slope it measured, the force it reached, the turns so far).
 - **Failures.** `Task.failure()` says why an unsuccessful episode failed, one of the task's `FAILURES`;
@@ -715,26 +714,24 @@ class Expert:
         yield from self._move((cx, cy, z_grasp), 0.1, grip=self._grip_for(half[1], force))
         yield from self._hold(6)
         if self.mode == "tactile":
-            # slip test: a quick 12 mm lift (faster than the carry starts, so a grip that passes holds in the
-            # transport); if the chip stays behind, the length of pad it covers shrinks (or it leaves the pad).
-            # Then squeeze 1.5x harder up there, lower back and retry; the first force that holds is < 1.5x the
-            # holding force, below the 2x breaking margin. The chip is carried at the squeeze that passed: no
-            # further increment, so the only gripper decision (squeeze harder) follows a slip the pads just
-            # felt and is made where no carry starts, and nothing but the last test says how hard to hold.
+            # slip test: lift 12 mm; if the chip stays behind, the length of pad it covers shrinks (or it leaves
+            # the pad). Then squeeze 1.5x harder and retry; the first force that holds is < 1.5x the holding force.
             for _ in range(8):
                 yield from self._wait_grasp()
                 length0 = self._contact_rows()
-                yield from self._move((cx, cy, z_grasp + 0.012), 0.15)
+                yield from self._move((cx, cy, z_grasp + 0.012), 0.06)
                 shrink = 0.0
-                for _ in range(10):  # watch a moment for slow creep
+                for _ in range(6):  # watch a moment for slow creep
                     yield self._action()
                     shrink = max(shrink, length0 - self._contact_rows())
-                if shrink < 0.3:
+                if shrink < 0.7:  # creep of a few mm happens even at twice the Coulomb force
                     break
                 force *= 1.5
                 yield from self._move((cx, cy, z_grasp + 0.012), 0.1, grip=self._grip_for(half[1], force))
-                yield from self._move((cx, cy, z_grasp), 0.1)
+                yield from self._move((cx, cy, z_grasp), 0.06)
                 yield from self._hold(3)
+            force *= 1.25  # margin for the transport; 1.5 x 1.25 stays below the 2x breaking margin
+            yield from self._move(self.tcp, 0.1, grip=self._grip_for(half[1], force))
         yield from self._move((cx, cy, 0.08), 0.08)
         yield from self._move((tx, ty, 0.08), 0.12)
         yield from self._move((tx, ty, t.FLOOR + 0.004 + z_grasp), 0.06)

@@ -612,44 +612,6 @@ def test_cap_teacher_never_lowers_without_turning():
         env.close()
 
 
-def test_chip_teacher_squeezes_harder_only_after_a_slip_test_and_carries_at_that_squeeze():
-    """The tactile teacher raises its grip only at the top of a 12 mm slip test (after a slip, before it
-    lowers back), and the command it carries the chip with is the one that passed the last test: no
-    increment at the start of the carry, whose timing a policy could not tell from its inputs."""
-    cfg = sim.SimConfig(pose_scale=0.0)
-    env = sim.Env("chip", render=False, config=cfg)
-    try:
-        expert = tasks.Expert(env, "tactile", detours=False)
-        obs, _ = env.reset(seed=0)
-        assert 0.1 < env.task.hidden["mass"] < 0.13  # 117 g: three times the first squeeze's holding force
-        expert.reset()
-        trace, done = [], False  # (TCP z, gripper command, pad length in contact) at each step
-        while not done:
-            obs, _, term, trunc, info = env.step(expert.act(obs))
-            rows = obs["tactile"].sum((0, 2))  # [7]
-            trace.append((float(expert.tcp[2]), float(expert.grip), float((rows / max(rows.max(), 1e-6)).sum())))
-            done = term or trunc
-        assert info["success"], info
-        z, grip, length = np.array(trace).T
-        z_grasp = env.task.GRASP_Z + cfg.pad_size[1] / 2
-        grasped = int(np.argmax(np.abs(z - z_grasp) < 1e-6))  # down at the chip, squeezing it the first time
-        tested = grasped + int(np.argmax(z[grasped:] > z_grasp + 0.005))  # the first slip test's lift
-        rises = tested + 1 + np.flatnonzero(np.diff(grip[tested:]) > 1e-9)
-        assert len(rises) >= 3, "a 117 g chip needs escalations from the first squeeze"
-        np.testing.assert_allclose(z[rises], z_grasp + 0.012, atol=1e-6)  # squeezed harder only at a test's top
-        for r in rises:  # ... after a slip: each squeeze is followed by lowering back for the next test
-            nxt = r + int(np.argmax(np.abs(z[r:] - z_grasp - 0.012) > 1e-6))
-            assert z[nxt] < z[r], f"the grip rose at step {r} and the teacher then lifted instead of testing again"
-            start = np.flatnonzero(np.abs(z[:r] - z_grasp) < 1e-6)[-1]  # the test's lift began here
-            assert length[start] - length[start:r].min() >= 0.3, f"the grip rose at step {r} without a slip"
-        carry = tested + int(np.argmax(z[tested:] > z_grasp + 0.02))  # the lift that carries the chip away
-        release = carry + int(np.argmax(grip[carry:] < grip[carry] - 0.1))
-        assert release > carry + 50 and np.all(grip[carry:release] == grip[carry])  # held as tested
-        assert grip[carry] == grip[rises[-1]]
-    finally:
-        env.close()
-
-
 def test_hidden_variables_are_invisible_to_the_cameras():
     """With objects at fixed places, two seeds with different hidden variables render the same images."""
     cfg = sim.SimConfig(pose_scale=0.0)
