@@ -213,6 +213,10 @@ def read_metadata(folder: str | os.PathLike, require_finished: bool = True) -> d
     return meta
 
 
+# Model sizes that a dataset decides (what its episodes hold); a mismatch names the --set that fixes it.
+MODEL_KEYS_FROM_DATA = ("image_size", "n_cams", "state_dim", "action_dim")
+
+
 def check_metadata(meta: dict, **expected: Any) -> None:
     """Raise a UserError if a metadata field differs from what the config expects, e.g. image_size=64."""
     for key, want in expected.items():
@@ -224,8 +228,9 @@ def check_metadata(meta: dict, **expected: Any) -> None:
         if isinstance(want, list):
             want = tuple(want)
         if have != want:
+            fix = f"--set model.{key}={have}" if key in MODEL_KEYS_FROM_DATA and have is not None else "change the config"
             raise UserError(f"dataset '{meta.get('folder', '?')}' has {key}={have!r} but the config asks for "
-                            f"{want!r}; collect a matching dataset or change the config.")
+                            f"{want!r}; pass {fix} or collect a dataset that matches the config.")
 
 
 def index_folder(folder: str | os.PathLike, env: str, fps: float, settings: dict | None = None) -> dict:

@@ -322,7 +322,7 @@ def test_gripper_relative_to_the_command_round_trips_and_needs_the_command_in_th
     data.write_metadata(d8, {**meta, "sim_config": None})
     with pytest.raises(UserError, match="grip_command_state=true"):
         train.train(d8, tmp_path / "n", smoke_cfg("train.steps=2", *sets), progress=False)
-    with pytest.raises(UserError, match="state_dim=7"):
+    with pytest.raises(UserError, match="has state_dim=7 but the config asks for 8; pass --set model.state_dim=7"):
         train.train(dataset, tmp_path / "m", smoke_cfg("train.steps=2", *sets), progress=False)
 
 
