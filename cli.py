@@ -99,7 +99,11 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=None, help="first evaluation seed (default: eval.seed of the checkpoint)")
     p.add_argument("--replan", type=int, default=None, help="query the policy every N steps (default: eval.replan)")
     p.add_argument("--ensemble", type=float, default=None,
-                   help="temporal ensembling weight m, as ACT's exp(-m i) (0: off; default: eval.ensemble)")
+                   help="temporal ensembling weight m, as ACT's exp(-m i) over chunks oldest first (0: off; ACT: "
+                        "0.01; m < 0 favours newer chunks; default: eval.ensemble)")
+    p.add_argument("--ensemble-dims", choices=("all", "arm"), default=None,
+                   help="ensemble every action dim, or the arm only with the gripper from the newest chunk "
+                        "(default: eval.ensemble_dims)")
     p.add_argument("--noise", choices=("fresh", "fixed"), default=None,
                    help="a new flow-noise draw per query, or the same draw all episode (default: eval.noise)")
     p.add_argument("--record", default=None, metavar="DIR", help="write one GIF per episode here")
@@ -249,7 +253,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             return robot.RealEnv(rcfg, task=task, dry_run=args.dry_run, yes=args.yes, grip_command_state=grip_state)
     res = evaluate.evaluate(args.ckpt, tasks, args.trials, out, condition=args.condition,
                             seed=args.seed, record_dir=args.record, device=args.device, replan=args.replan,
-                            ensemble=args.ensemble, noise=args.noise,
+                            ensemble=args.ensemble, noise=args.noise, ensemble_dims=args.ensemble_dims,
                             make_env=make_env, progress=not args.no_progress)
     print(evaluate.results_table([res]))
     print(f"results: {out}/results.json, episodes: {out}/episodes.jsonl")

@@ -50,6 +50,7 @@ MODEL_INT_RANGES: dict[str, tuple[int, int, str]] = {
 }
 MAX_BATCH = 4096  # samples per optimizer step and process, 128x the default 32: larger is a typo, not a batch
 MAX_TRIALS = 10_000  # evaluate.eval_seed gives each task a block of 10,000 seeds; more trials would reuse the next task's
+MAX_ENSEMBLE = 10.0  # |m| of temporal ensembling: at 10 one of two chunks a step apart already holds e^-10 of the weight
 SEED_LIMIT = 2 ** 32  # seeds lie in [0, 2³²): numpy refuses negative ones, and every seed this code derives stays in int64
 
 
@@ -294,7 +295,11 @@ class EvalConfig:
     replan: int = 10  # query the policy every `replan` steps and execute its chunk in between
     trials: int = 20
     seed: int = 1_000_000_000  # evaluation seeds start here; `collect` seeds (seed·10⁶ + …) stay below it for --seed < 1000
-    ensemble: float = 0.0  # temporal ensembling weight m (ACT: 0.01); 0 executes the newest chunk as it is
+    ensemble: float = 0.0  # temporal ensembling weight m (ACT: 0.01); 0 executes the newest chunk as it is;
+    #   m > 0 weights older predictions more (ACT), m < 0 newer ones
+    ensemble_dims: Literal["all", "arm"] = "all"  # what ensembling averages: every action dim, or the six arm
+    #   dims only, the gripper then coming from the newest chunk (an average of "closed" and "open"
+    #   predictions is a half-open gripper that opens late)
     noise: Literal["fresh", "fixed"] = "fresh"  # a new flow-noise draw per query, or the episode's draw every time
 
     def __post_init__(self) -> None:
@@ -306,8 +311,10 @@ class EvalConfig:
                        f"evaluation seeds)")
         if not 0 <= self.seed < SEED_LIMIT:
             bad.append(f"seed {self.seed} must lie in 0..{SEED_LIMIT - 1}")
-        if not (math.isfinite(self.ensemble) and self.ensemble >= 0):
-            bad.append(f"ensemble {self.ensemble} must be a finite number >= 0")
+        if not (math.isfinite(self.ensemble) and abs(self.ensemble) <= MAX_ENSEMBLE):
+            bad.append(f"ensemble {self.ensemble} must be a finite number in [-{MAX_ENSEMBLE}, {MAX_ENSEMBLE}]")
+        if self.ensemble_dims not in ("all", "arm"):
+            bad.append(f"ensemble_dims {self.ensemble_dims!r} must be 'all' or 'arm'")
         if bad:
             raise ValueError("; ".join(bad))
 

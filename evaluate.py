@@ -28,8 +28,8 @@ from tqdm import tqdm
 import data
 import foretac
 import sim
-from common import TASKS, UserError, append_jsonl, atomic_path, atomic_write_text, format_table, output_dir, tally
-from config import Config, EvalConfig
+from common import JOINTS, TASKS, UserError, append_jsonl, atomic_path, atomic_write_text, format_table, output_dir, tally
+from config import MAX_ENSEMBLE, Config, EvalConfig
 from foretac import PolicyModule
 from train import make_dataset, to_device
 
@@ -43,22 +43,29 @@ class Policy:
     forecasts it made, for the forecast MAE.
 
     Two ways to make successive chunks agree (`EvalConfig`):
-    - `ensemble` m > 0: temporal ensembling (ACT, Zhao et al. 2023): the action at step t is the mean
-      of every stored chunk's prediction for t, the i-th oldest weighted exp(−m·i).
+    - `ensemble` m != 0: temporal ensembling (ACT, Zhao et al. 2023): the action at step t is the mean
+      of every stored chunk's prediction for t, the i-th oldest weighted exp(−m·i) (m > 0, ACT's 0.01,
+      favours older predictions, m < 0 newer ones). `ensemble_dims="arm"` averages the six arm dims
+      only and takes the gripper from the newest chunk, so that a decision to open or squeeze acts at
+      once instead of fading in over the chunks that predate it.
     - `noise: fixed`: every query starts the flow from the same noise draw (the episode's), so that
       chunks differ only where the observation does; `fresh` draws new noise per query (π0).
     """
 
     def __init__(self, model: PolicyModule, normalizer: data.Normalizer, replan: int, device: torch.device, seed: int = 0,
-                 ensemble: float = 0.0, noise: str = "fresh"):
+                 ensemble: float = 0.0, noise: str = "fresh", ensemble_dims: str = "all"):
         if not 1 <= replan <= model.cfg.horizon:
             raise UserError(f"replan {replan} must lie between 1 and the model's chunk horizon {model.cfg.horizon}.")
-        if not (math.isfinite(ensemble) and ensemble >= 0):
-            raise UserError(f"ensemble {ensemble} must be a finite number >= 0 (0 turns temporal ensembling off).")
+        if not (math.isfinite(ensemble) and abs(ensemble) <= MAX_ENSEMBLE):
+            raise UserError(f"ensemble {ensemble} must be a finite number in [-{MAX_ENSEMBLE}, {MAX_ENSEMBLE}] (0 turns "
+                            f"temporal ensembling off; ACT uses 0.01).")
+        if ensemble_dims not in ("all", "arm"):
+            raise UserError(f"ensemble_dims '{ensemble_dims}' must be 'all' (every action dim) or 'arm' (the gripper "
+                            f"from the newest chunk).")
         if noise not in ("fresh", "fixed"):
             raise UserError(f"noise '{noise}' must be 'fresh' or 'fixed'.")
         self.model, self.normalizer, self.replan, self.device = model.eval(), normalizer, replan, device
-        self.ensemble, self.noise = float(ensemble), noise
+        self.ensemble, self.noise, self.ensemble_dims = float(ensemble), noise, ensemble_dims
         self.gen = torch.Generator(device=device)
         self.seed = seed
         self.reset()
@@ -69,11 +76,12 @@ class Policy:
 
     @classmethod
     def from_loaded(cls, model: PolicyModule, cfg: Config, ck: dict, device: torch.device, replan: int | None = None,
-                    ensemble: float | None = None, noise: str | None = None) -> "Policy":
+                    ensemble: float | None = None, noise: str | None = None, ensemble_dims: str | None = None) -> "Policy":
         """From the outputs of `foretac.load_checkpoint` (model, config, raw checkpoint); None keeps cfg.eval's."""
         e = cfg.eval
         return cls(model, data.Normalizer.from_state_dict(ck["normalizer"]), e.replan if replan is None else replan, device,
-                   ensemble=e.ensemble if ensemble is None else ensemble, noise=e.noise if noise is None else noise)
+                   ensemble=e.ensemble if ensemble is None else ensemble, noise=e.noise if noise is None else noise,
+                   ensemble_dims=e.ensemble_dims if ensemble_dims is None else ensemble_dims)
 
     def reset(self, seed: int | None = None) -> None:
         self.history: deque = deque(maxlen=self.model.cfg.tactile_history)
@@ -112,14 +120,16 @@ class Policy:
             chunk = self.normalizer.unnormalize_actions(a[0].cpu().numpy())  # [H, A] as the model predicts
             c = self.model.cfg  # relative to the state (joints or TCP) -> joint targets; IK only for executed steps
             chunk = data.chunk_from_model(chunk, np.asarray(obs["state"], np.float64), c.delta_dims, c.action_frame,
-                                          steps=None if self.ensemble > 0 else self.replan, gripper_ref=c.gripper_ref)
+                                          steps=None if self.ensemble else self.replan, gripper_ref=c.gripper_ref)
             self.chunks.append((self.t, chunk))
         while self.t - self.chunks[0][0] >= len(self.chunks[0][1]):  # chunks that end before t
             self.chunks.popleft()
-        if self.ensemble > 0:
+        if self.ensemble:
             preds = np.stack([c[self.t - t0] for t0, c in self.chunks])  # [n, A], oldest first
             w = np.exp(-self.ensemble * np.arange(len(preds)))  # [n]
             action = (w[:, None] * preds).sum(0) / w.sum()
+            if self.ensemble_dims == "arm":
+                action[JOINTS:] = preds[-1, JOINTS:]
         else:
             t0, chunk = self.chunks[-1]
             action = chunk[self.t - t0]
@@ -333,10 +343,15 @@ def trained_sim_settings(ck: dict) -> dict:
     return json.loads(raw) if raw not in (None, "null") else {}
 
 
+# What an episode line written before a run_id key existed was run with.
+RUN_ID_DEFAULTS = {"ensemble_dims": "all"}
+
+
 def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str | Path, condition: str = "normal",
              seed: int | None = None, record_dir: str | Path | None = None, device: str = "auto",
              replan: int | None = None, make_env: Callable | None = None, progress: bool = True,
-             ensemble: float | None = None, noise: str | None = None, sim_overrides: dict | None = None) -> dict:
+             ensemble: float | None = None, noise: str | None = None, sim_overrides: dict | None = None,
+             ensemble_dims: str | None = None) -> dict:
     """Closed-loop success of a checkpoint on `tasks` × `trials`; results appended as they come.
 
     The simulator is set up as it was for the training data (the checkpoint's `sim_config`), with
@@ -350,7 +365,7 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
         raise UserError(f"--trials must be at least 1, got {trials}.")
     dev = foretac.resolve_device(device)
     model, cfg, ck = foretac.load_checkpoint(ckpt, dev)
-    policy = Policy.from_loaded(model, cfg, ck, dev, replan, ensemble, noise)
+    policy = Policy.from_loaded(model, cfg, ck, dev, replan, ensemble, noise, ensemble_dims)
     base = cfg.eval.seed if seed is None else seed
     seeds = {task: [eval_seed(base, TASKS.index(task) if task in TASKS else ti, k) for k in range(trials)]
              for ti, task in enumerate(tasks)}
@@ -363,7 +378,8 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
         settings = {**trained_sim_settings(ck), **(sim_overrides or {})}
         sim_cfg = sim.config_from(settings) if settings else None
     run_id = {"ckpt": str(ckpt), "ckpt_step": int(ck["step"]), "condition": condition, "replan": policy.replan,
-              "ensemble": policy.ensemble, "noise": policy.noise, "sim": sim_overrides or None}
+              "ensemble": policy.ensemble, "ensemble_dims": policy.ensemble_dims, "noise": policy.noise,
+              "sim": sim_overrides or None}
     out = Path(out_dir)
     log = out / "episodes.jsonl"
     done = {}
@@ -373,7 +389,7 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
                 r = json.loads(line)
             except json.JSONDecodeError:
                 continue  # a line cut by a crash: that episode runs again
-            differs = [k for k, v in run_id.items() if r.get(k) != v]
+            differs = [k for k, v in run_id.items() if r.get(k, RUN_ID_DEFAULTS.get(k)) != v]
             if differs:
                 k = differs[0]
                 raise UserError(f"'{log}' holds episodes run with {k}={r.get(k)!r} (this run: {run_id[k]!r}); "

@@ -507,10 +507,17 @@ def test_policy_and_evaluate_resume(dataset, tmp_path):
     assert res2 == res and len((out / "episodes.jsonl").read_text().splitlines()) == 4
     # other settings into the same folder would mix two runs in one table: refused, naming the setting
     for kw, key in (({"replan": 4}, "replan=5"), ({"replan": 5, "ensemble": 0.01}, "ensemble=0.0"),
-                    ({"replan": 5, "noise": "fixed"}, "noise='fresh'")):
+                    ({"replan": 5, "noise": "fixed"}, "noise='fresh'"),
+                    ({"replan": 5, "ensemble_dims": "arm"}, "ensemble_dims='all'")):
         with pytest.raises(UserError, match=key):
             evaluate.evaluate(ck, ["peg", "chip"], 2, out, make_env=lambda task: 1 / 0, progress=False, **kw)
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 4
+    # lines written before `ensemble_dims` existed resume as run with its default
+    lines = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    (out / "episodes.jsonl").write_text("".join(json.dumps({k: v for k, v in r.items() if k != "ensemble_dims"}) + "\n"
+                                                for r in lines))
+    res3 = evaluate.evaluate(ck, ["peg", "chip"], 2, out, make_env=lambda task: 1 / 0, progress=False, replan=5)
+    assert res3["tasks"] == res["tasks"]
     table = evaluate.results_table([res]).splitlines()
     assert table[0].split() == ["variant", "condition", "peg", "chip", "average"]
     assert table[2].split() == ["foretac", "normal", "0/2", "0/2", "0.0%"]  # the line env never succeeds
@@ -671,10 +678,10 @@ def _obs() -> dict:
             "tactile": np.zeros((2, 7, 4), np.float32)}
 
 
-@pytest.mark.parametrize("replan, m", [(1, 0.01), (1, 0.5), (2, 0.1), (6, 0.3)])
+@pytest.mark.parametrize("replan, m", [(1, 0.01), (1, 0.5), (2, 0.1), (6, 0.3), (1, -0.2), (3, -1.0)])
 def test_temporal_ensembling_matches_a_naive_weighted_mean(replan, m):
     """ACT's rule by hand: at step t, every chunk queried at t0 <= t < t0 + H predicts a[t - t0];
-    the i-th oldest gets weight exp(-m i)."""
+    the i-th oldest gets weight exp(-m i) (m < 0: the newest the most)."""
     H, steps = 6, 15
     policy = evaluate.Policy(ChunkModel(H), _identity_normalizer(), replan, torch.device("cpu"), ensemble=m)
     got = [policy.act(_obs())[0] for _ in range(steps)]
@@ -691,6 +698,18 @@ def test_temporal_ensembling_by_hand_with_acts_weights():
     got = [policy.act(_obs())[0] for _ in range(3)]
     w = [1.0, 0.990049834, 0.980198673]
     assert got[2] == pytest.approx((2 * w[0] + 101 * w[1] + 200 * w[2]) / sum(w), abs=1e-6)
+
+
+def test_ensembling_the_arm_only_takes_the_gripper_from_the_newest_chunk():
+    """At t = 2 (replan 1) three chunks predict 2, 101 and 200 in every dim: the arm gets their ACT
+    mean, the gripper the newest chunk's 200; with every dim ensembled the gripper is that mean too."""
+    w = np.exp(-0.01 * np.arange(3))
+    mean = (2 * w[0] + 101 * w[1] + 200 * w[2]) / w.sum()
+    for dims, grip in (("arm", 200.0), ("all", mean)):
+        policy = evaluate.Policy(ChunkModel(6), _identity_normalizer(), 1, torch.device("cpu"), ensemble=0.01,
+                                 ensemble_dims=dims)
+        a = [policy.act(_obs()) for _ in range(3)][2]
+        assert a[:6] == pytest.approx([mean] * 6, abs=1e-6) and a[6] == pytest.approx(grip, abs=1e-6)
 
 
 def test_gif_shows_large_views_pads_forecasts_and_the_outcome_at_the_end(tmp_path):
@@ -748,8 +767,9 @@ def test_fixed_noise_repeats_the_draw_and_fresh_noise_does_not(dataset, tmp_path
 
 def test_policy_refuses_bad_settings():
     model = ChunkModel(6)
-    for kw, match in (({"replan": 0}, "replan 0"), ({"replan": 7}, "replan 7"), ({"ensemble": -1.0}, "ensemble"),
-                      ({"ensemble": float("nan")}, "ensemble"), ({"noise": "sometimes"}, "noise")):
+    for kw, match in (({"replan": 0}, "replan 0"), ({"replan": 7}, "replan 7"), ({"ensemble": -11.0}, "ensemble"),
+                      ({"ensemble": float("nan")}, "ensemble"), ({"noise": "sometimes"}, "noise"),
+                      ({"ensemble_dims": "grip"}, "ensemble_dims")):
         args = {"replan": 1} | kw
         with pytest.raises(UserError, match=match):
             evaluate.Policy(model, _identity_normalizer(), args.pop("replan"), torch.device("cpu"), **args)
