@@ -25,6 +25,7 @@ import sys
 from pathlib import Path
 
 from common import CONDITIONS, TASKS, VARIANTS, UserError, check_writable, format_table, parse_names, parse_override
+from config import ENSEMBLE_DIMS
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -101,7 +102,7 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ensemble", type=float, default=None,
                    help="temporal ensembling weight m, as ACT's exp(-m i) over chunks oldest first (0: off; ACT: "
                         "0.01; m < 0 favours newer chunks; default: eval.ensemble)")
-    p.add_argument("--ensemble-dims", choices=("all", "arm"), default=None,
+    p.add_argument("--ensemble-dims", choices=ENSEMBLE_DIMS, default=None,
                    help="ensemble every action dim, or the arm only with the gripper from the newest chunk "
                         "(default: eval.ensemble_dims)")
     p.add_argument("--noise", choices=("fresh", "fixed"), default=None,

@@ -50,6 +50,7 @@ MODEL_INT_RANGES: dict[str, tuple[int, int, str]] = {
 }
 MAX_BATCH = 4096  # samples per optimizer step and process, 128x the default 32: larger is a typo, not a batch
 MAX_TRIALS = 10_000  # evaluate.eval_seed gives each task a block of 10,000 seeds; more trials would reuse the next task's
+ENSEMBLE_DIMS = ("all", "arm")  # what temporal ensembling averages (EvalConfig.ensemble_dims)
 MAX_ENSEMBLE = 10.0  # |m| of temporal ensembling: at 10 one of two chunks a step apart already holds e^-10 of the weight
 SEED_LIMIT = 2 ** 32  # seeds lie in [0, 2³²): numpy refuses negative ones, and every seed this code derives stays in int64
 
@@ -313,7 +314,7 @@ class EvalConfig:
             bad.append(f"seed {self.seed} must lie in 0..{SEED_LIMIT - 1}")
         if not (math.isfinite(self.ensemble) and abs(self.ensemble) <= MAX_ENSEMBLE):
             bad.append(f"ensemble {self.ensemble} must be a finite number in [-{MAX_ENSEMBLE}, {MAX_ENSEMBLE}]")
-        if self.ensemble_dims not in ("all", "arm"):
+        if self.ensemble_dims not in ENSEMBLE_DIMS:
             bad.append(f"ensemble_dims {self.ensemble_dims!r} must be 'all' or 'arm'")
         if bad:
             raise ValueError("; ".join(bad))

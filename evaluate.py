@@ -29,7 +29,7 @@ import data
 import foretac
 import sim
 from common import JOINTS, TASKS, UserError, append_jsonl, atomic_path, atomic_write_text, format_table, output_dir, tally
-from config import MAX_ENSEMBLE, Config, EvalConfig
+from config import ENSEMBLE_DIMS, MAX_ENSEMBLE, Config, EvalConfig
 from foretac import PolicyModule
 from train import make_dataset, to_device
 
@@ -59,7 +59,7 @@ class Policy:
         if not (math.isfinite(ensemble) and abs(ensemble) <= MAX_ENSEMBLE):
             raise UserError(f"ensemble {ensemble} must be a finite number in [-{MAX_ENSEMBLE}, {MAX_ENSEMBLE}] (0 turns "
                             f"temporal ensembling off; ACT uses 0.01).")
-        if ensemble_dims not in ("all", "arm"):
+        if ensemble_dims not in ENSEMBLE_DIMS:
             raise UserError(f"ensemble_dims '{ensemble_dims}' must be 'all' (every action dim) or 'arm' (the gripper "
                             f"from the newest chunk).")
         if noise not in ("fresh", "fixed"):
