@@ -108,6 +108,10 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--noise", choices=("fresh", "fixed"), default=None,
                    help="a new flow-noise draw per query, or the same draw all episode (default: eval.noise)")
     p.add_argument("--record", default=None, metavar="DIR", help="write one GIF per episode here")
+    p.add_argument("--workers", type=int, default=1,
+                   help="simulator processes rolling out episodes in parallel on the CPU, the torch threads shared "
+                        "among them (2 on 2 cores is about twice as fast; recorded with the run, as the thread "
+                        "count changes the rollouts)")
     p.add_argument("--out", default=None, help="results folder (default: beside the checkpoint, eval_<condition>)")
     p.add_argument("--env", choices=("sim", "real"), default="sim")
     p.add_argument("--robot", default="configs/robot.yaml", help="robot config for --env real")
@@ -255,7 +259,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     res = evaluate.evaluate(args.ckpt, tasks, args.trials, out, condition=args.condition,
                             seed=args.seed, record_dir=args.record, device=args.device, replan=args.replan,
                             ensemble=args.ensemble, noise=args.noise, ensemble_dims=args.ensemble_dims,
-                            make_env=make_env, progress=not args.no_progress)
+                            make_env=make_env, progress=not args.no_progress, workers=args.workers)
     print(evaluate.results_table([res]))
     print(f"results: {out}/results.json, episodes: {out}/episodes.jsonl")
     return 0

@@ -22,12 +22,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import multiprocessing as mp
 import os
-import queue
 import time
-import traceback
-from collections import deque
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -35,7 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 import sim
-from common import CONDITIONS, TASKS, UserError, append_jsonl, output_dir, to_dict
+from common import CONDITIONS, TASKS, UserError, append_jsonl, make_pool, output_dir, to_dict, usable_cores
 from tasks import MODES
 from data import (ARRAY_KEYS, FORMAT_VERSION, FPS, META_NAME, check_format_version, episode_name, load_episode,
                   make_episode, save_episode, write_metadata)
@@ -113,80 +109,6 @@ class _AttemptRunner:
         self.task, self.env, self.expert = None, None, None
 
 
-def _worker_main(jobs: Any, results: Any, factory: Callable, condition: str, image_size: int, out: Path,
-                 teacher: str) -> None:
-    """Entry point of a collect worker process: attempts in, ("ok" | "user" | "error", payload) out."""
-    runner = _AttemptRunner(factory, condition, image_size, out, teacher)
-    try:
-        while (job := jobs.get()) is not None:
-            try:
-                results.put(("ok", runner.run(job)))
-            except UserError as e:
-                results.put(("user", str(e)))
-            except Exception:
-                results.put(("error", traceback.format_exc()))
-    except KeyboardInterrupt:
-        pass
-    finally:
-        runner.close()
-
-
-class _InlinePool:
-    """workers=1: attempts run in this process, in the order submitted."""
-
-    def __init__(self, *args: Any):
-        self.runner, self.done = _AttemptRunner(*args), deque()
-
-    def submit(self, job: tuple) -> None:
-        self.done.append(self.runner.run(job))
-
-    def get(self) -> dict:
-        return self.done.popleft()
-
-    def close(self) -> None:
-        self.runner.close()
-
-
-class _ProcessPool:
-    """N spawned worker processes, each with its own env, fed one attempt at a time."""
-
-    def __init__(self, n: int, *args: Any):
-        ctx = mp.get_context("spawn")  # no fork: a forked pybullet/torch parent is not safe to copy
-        self.jobs, self.results = ctx.Queue(), ctx.Queue()
-        self.procs = [ctx.Process(target=_worker_main, args=(self.jobs, self.results, *args), daemon=True)
-                      for _ in range(n)]
-        for p in self.procs:
-            p.start()
-
-    def submit(self, job: tuple) -> None:
-        self.jobs.put(job)
-
-    def get(self) -> dict:
-        while True:
-            try:
-                kind, payload = self.results.get(timeout=1.0)
-                break
-            except queue.Empty:
-                dead = [p.exitcode for p in self.procs if p.exitcode is not None]
-                if dead:
-                    raise UserError(f"a collect worker died (exit code {dead[0]}; -9 is usually out of memory); "
-                                    f"whole episodes are kept, rerun the same command to resume.") from None
-        if kind == "user":
-            raise UserError(payload)
-        if kind == "error":
-            raise RuntimeError(f"a collect worker failed:\n{payload}")
-        return payload
-
-    def close(self) -> None:
-        for _ in self.procs:
-            self.jobs.put(None)
-        for p in self.procs:
-            p.join(timeout=10)
-            if p.is_alive():
-                p.terminate()
-                p.join()
-
-
 def _read_meta_raw(out: Path) -> dict | None:
     """meta.json of a folder being collected into, finished or not (None if there is none)."""
     path = out / META_NAME
@@ -235,7 +157,7 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
         attempt_seed(seed, task, 0)  # unknown task / bad seed -> UserError
     if episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {episodes}.")
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    cores = usable_cores()
     if not 1 <= workers <= max(2, cores):
         raise UserError(f"--workers must lie in 1..{max(2, cores)} on this machine ({cores} CPU cores), got {workers}: "
                         f"each worker is a simulator process that keeps one core busy, so more only cost memory.")
@@ -311,12 +233,12 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
     env_config = old.get("sim_config") if old else None
     t0 = time.perf_counter()
     args = (env_factory, condition, image_size, out, expert)
-    pool: _InlinePool | _ProcessPool | None = None  # started at the first attempt: a finished run starts nothing
+    pool = None  # started at the first attempt: a finished run starts nothing
     try:
         pending = 0
         while True:
             while pending < workers and (job := next_job()) is not None:
-                pool = pool or (_InlinePool(*args) if workers == 1 else _ProcessPool(workers, *args))
+                pool = pool or make_pool(workers, _AttemptRunner, *args, what="collect")
                 pool.submit(job)
                 pending += 1
             if pending == 0:

@@ -12,15 +12,21 @@
   allowed ones. No `eval`, no `_target_`.
 - `atomic_write_bytes` / `atomic_path` write to a temporary name in the same folder and rename,
   so an interrupted run never leaves a half-written file under the final name.
+- `make_pool(workers, runner_cls, *args)`: jobs in, records out, in this process (1) or in spawned
+  worker processes, each holding its own `runner_cls(*args)`; what `collect` and `eval` run episodes with.
 """
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import multiprocessing as mp
 import os
+import queue
 import tempfile
+import traceback
 import types
 import typing
+from collections import deque
 from pathlib import Path
 from typing import Any, Iterator, Literal, Sequence
 
@@ -291,3 +297,98 @@ def format_table(header: Sequence[str], rows: Sequence[Sequence[Any]], left: int
     fmt = lambda r: "  ".join(c.ljust(w) if i < left else c.rjust(w)  # noqa: E731
                               for i, (c, w) in enumerate(zip(r, widths))).rstrip()
     return "\n".join([fmt(cells[0]), "  ".join("-" * w for w in widths)] + [fmt(r) for r in cells[1:]])
+
+
+# =============================================================================================
+# Worker pools: episodes of collect and eval, one simulator per process
+# =============================================================================================
+def usable_cores() -> int:
+    """CPU cores this process may run on (its affinity where the platform tells it)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+class InlinePool:
+    """workers=1: jobs run in this process, in the order submitted, on one `runner_cls(*args)`."""
+
+    def __init__(self, runner_cls: type, *args: Any):
+        self.runner, self.done = runner_cls(*args), deque()
+
+    def submit(self, job: Any) -> None:
+        self.done.append(self.runner.run(job))
+
+    def get(self) -> dict:
+        return self.done.popleft()
+
+    def close(self) -> None:
+        self.runner.close()
+
+
+def _pool_worker(jobs: Any, results: Any, runner_cls: type, args: tuple) -> None:
+    """Entry point of a worker process: jobs in, ("ok" | "user" | "error", payload) out, until a None job."""
+    runner = None
+    try:
+        runner = runner_cls(*args)
+        while (job := jobs.get()) is not None:
+            try:
+                results.put(("ok", runner.run(job)))
+            except UserError as e:
+                results.put(("user", str(e)))
+            except Exception:
+                results.put(("error", traceback.format_exc()))
+    except KeyboardInterrupt:
+        pass
+    except UserError as e:  # the runner could not start (a bad checkpoint, a missing library)
+        results.put(("user", str(e)))
+    except Exception:
+        results.put(("error", traceback.format_exc()))
+    finally:
+        if runner is not None:
+            runner.close()
+
+
+class ProcessPool:
+    """`n` spawned worker processes, each with its own `runner_cls(*args)` (and so its own simulator), fed
+    one job at a time; `runner_cls` and `args` must pickle. Spawned, never forked: a forked pybullet or
+    torch parent is not safe to copy. `what` names the command in the message of a worker that died."""
+
+    def __init__(self, n: int, runner_cls: type, *args: Any, what: str = "worker"):
+        ctx = mp.get_context("spawn")
+        self.what = what
+        self.jobs, self.results = ctx.Queue(), ctx.Queue()
+        self.procs = [ctx.Process(target=_pool_worker, args=(self.jobs, self.results, runner_cls, args), daemon=True)
+                      for _ in range(n)]
+        for p in self.procs:
+            p.start()
+
+    def submit(self, job: Any) -> None:
+        self.jobs.put(job)
+
+    def get(self) -> dict:
+        while True:
+            try:
+                kind, payload = self.results.get(timeout=1.0)
+                break
+            except queue.Empty:
+                dead = [p.exitcode for p in self.procs if p.exitcode is not None]
+                if dead:
+                    raise UserError(f"a {self.what} worker died (exit code {dead[0]}; -9 is usually out of memory); "
+                                    f"whole episodes are kept, rerun the same command to resume.") from None
+        if kind == "user":
+            raise UserError(payload)
+        if kind == "error":
+            raise RuntimeError(f"a {self.what} worker failed:\n{payload}")
+        return payload
+
+    def close(self) -> None:
+        for _ in self.procs:
+            self.jobs.put(None)
+        for p in self.procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.terminate()
+                p.join()
+
+
+def make_pool(workers: int, runner_cls: type, *args: Any, what: str = "worker") -> InlinePool | ProcessPool:
+    """An `InlinePool` for workers=1, else a `ProcessPool` of that many processes."""
+    return InlinePool(runner_cls, *args) if workers == 1 else ProcessPool(workers, runner_cls, *args, what=what)

@@ -313,9 +313,13 @@ class EvalConfig:
         if not 0 <= self.seed < SEED_LIMIT:
             bad.append(f"seed {self.seed} must lie in 0..{SEED_LIMIT - 1}")
         if not (math.isfinite(self.ensemble) and abs(self.ensemble) <= MAX_ENSEMBLE):
-            bad.append(f"ensemble {self.ensemble} must be a finite number in [-{MAX_ENSEMBLE}, {MAX_ENSEMBLE}]")
+            bad.append(f"ensemble {self.ensemble} must be a finite number in [-{MAX_ENSEMBLE}, {MAX_ENSEMBLE}] (0 turns "
+                       f"temporal ensembling off; ACT uses 0.01)")
         if self.ensemble_dims not in ENSEMBLE_DIMS:
-            bad.append(f"ensemble_dims {self.ensemble_dims!r} must be 'all' or 'arm'")
+            bad.append(f"ensemble_dims {self.ensemble_dims!r} must be 'all' (every action dim) or 'arm' (the gripper "
+                       f"from the newest chunk)")
+        if self.noise not in ("fresh", "fixed"):
+            bad.append(f"noise {self.noise!r} must be 'fresh' or 'fixed'")
         if bad:
             raise ValueError("; ".join(bad))
 

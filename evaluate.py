@@ -28,8 +28,9 @@ from tqdm import tqdm
 import data
 import foretac
 import sim
-from common import JOINTS, TASKS, UserError, append_jsonl, atomic_path, atomic_write_text, format_table, output_dir, tally
-from config import ENSEMBLE_DIMS, MAX_ENSEMBLE, Config, EvalConfig
+from common import (JOINTS, TASKS, UserError, append_jsonl, atomic_path, atomic_write_text, format_table, make_pool,
+                    output_dir, tally, usable_cores)
+from config import Config, EvalConfig
 from foretac import PolicyModule
 from train import make_dataset, to_device
 
@@ -56,14 +57,10 @@ class Policy:
                  ensemble: float = 0.0, noise: str = "fresh", ensemble_dims: str = "all"):
         if not 1 <= replan <= model.cfg.horizon:
             raise UserError(f"replan {replan} must lie between 1 and the model's chunk horizon {model.cfg.horizon}.")
-        if not (math.isfinite(ensemble) and abs(ensemble) <= MAX_ENSEMBLE):
-            raise UserError(f"ensemble {ensemble} must be a finite number in [-{MAX_ENSEMBLE}, {MAX_ENSEMBLE}] (0 turns "
-                            f"temporal ensembling off; ACT uses 0.01).")
-        if ensemble_dims not in ENSEMBLE_DIMS:
-            raise UserError(f"ensemble_dims '{ensemble_dims}' must be 'all' (every action dim) or 'arm' (the gripper "
-                            f"from the newest chunk).")
-        if noise not in ("fresh", "fixed"):
-            raise UserError(f"noise '{noise}' must be 'fresh' or 'fixed'.")
+        try:  # the one check of these settings, shared with the config file's eval section
+            EvalConfig(replan=replan, ensemble=ensemble, noise=noise, ensemble_dims=ensemble_dims)
+        except ValueError as e:
+            raise UserError(f"bad rollout setting: {e}.") from None
         self.model, self.normalizer, self.replan, self.device = model.eval(), normalizer, replan, device
         self.ensemble, self.noise, self.ensemble_dims = float(ensemble), noise, ensemble_dims
         self.gen = torch.Generator(device=device)
@@ -344,26 +341,84 @@ def trained_sim_settings(ck: dict) -> dict:
 
 
 # What an episode line written before a run_id key existed was run with.
-RUN_ID_DEFAULTS = {"ensemble_dims": "all"}
+RUN_ID_DEFAULTS = {"ensemble_dims": "all", "workers": 1}
+
+
+class _EpisodeRunner:
+    """Rolls out evaluation episodes (task, seed) -> their episodes.jsonl record, in this process or in
+    a pool worker (common.make_pool): its own Policy of the checkpoint, the env of the current task
+    (closed when the task changes and at `close`; a real cell's close() stops the arm), GIFs when
+    `record_dir` is set. `threads` > 0 sets this process's torch threads (a worker's share of the cores)."""
+
+    def __init__(self, ckpt: str, device: str, settings: dict, run_id: dict, condition: str, sim_settings: dict,
+                 record_dir: str | None, threads: int = 0, make_env: Callable | None = None):
+        if threads > 0:
+            torch.set_num_threads(threads)
+        self.dev = torch.device(device)
+        model, self.cfg, ck = foretac.load_checkpoint(ckpt, self.dev)
+        self.policy = Policy.from_loaded(model, self.cfg, ck, self.dev, **settings)
+        self.run_id, self.condition, self.record_dir, self.make_env = run_id, condition, record_dir, make_env
+        self.sim_cfg = sim.config_from(sim_settings) if sim_settings and make_env is None else None
+        self.task, self.env = None, None
+
+    def run(self, job: tuple[str, int]) -> dict:
+        task, s = job
+        if task != self.task:
+            self.close()
+            self.env = self.make_env(task) if self.make_env else sim.Env(
+                task, condition=self.condition, image_size=self.cfg.model.image_size, config=self.sim_cfg)
+            self.task = task
+        m, policy = self.cfg.model, self.policy
+        t0 = time.perf_counter()
+        r = rollout(self.env, policy, s, record=self.record_dir is not None)
+        e = forecast_errors(policy.forecasts, r["tactile"], m.forecast_offsets) if m.uses_forecast else np.zeros((0, 4))
+        rec = {**self.run_id, "variant": m.variant, "task": task, "seed": s,
+               "success": r["success"], "steps": r["steps"], "wall_s": round(time.perf_counter() - t0, 2),
+               "forecast_mae": e.mean(0).tolist() if len(e) else None, "forecast_n": int(len(e)),
+               "info": {k: v for k, v in r["info"].items() if isinstance(v, (bool, int, float, str))}}
+        if r["hidden"] is not None:
+            rec["hidden"] = r["hidden"]
+        if self.record_dir is not None:
+            outcome = "success" if r["success"] else f"failed: {r['info'].get('failure') or 'not done in time'}"
+            write_gif(Path(self.record_dir) / f"{task}_{s}_{'ok' if r['success'] else 'fail'}.gif", r["frames"],
+                      title=f"{task} · {m.variant}", outcome=outcome, forecasts=policy.forecasts,
+                      tactile=r["tactile"], offsets=m.forecast_offsets if policy.forecasts else ())
+        return rec
+
+    def close(self) -> None:
+        if self.env is not None:
+            env, self.env, self.task = self.env, None, None
+            env.close()
 
 
 def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str | Path, condition: str = "normal",
              seed: int | None = None, record_dir: str | Path | None = None, device: str = "auto",
              replan: int | None = None, make_env: Callable | None = None, progress: bool = True,
              ensemble: float | None = None, noise: str | None = None, sim_overrides: dict | None = None,
-             ensemble_dims: str | None = None) -> dict:
+             ensemble_dims: str | None = None, workers: int = 1) -> dict:
     """Closed-loop success of a checkpoint on `tasks` × `trials`; results appended as they come.
 
     The simulator is set up as it was for the training data (the checkpoint's `sim_config`), with
     `sim_overrides` (SimConfig fields) on top, e.g. shorter episodes for a smoke run.
 
+    `workers` > 1 rolls episodes out in that many simulator processes on the CPU, each with its share of
+    the torch threads (1 on 2 cores): every episode depends on its seed alone, so the records are those
+    of a single process running with that many threads; the run is recorded with its `workers`, as a
+    different thread count changes the floating-point sums and so the rollouts.
+
     `out_dir/episodes.jsonl` gets one line per finished episode; a rerun with the same arguments
-    skips the episodes already there, so a crash loses at most the running one. Writes
+    skips the episodes already there, so a crash loses at most the running ones. Writes
     `out_dir/results.json` and returns the same dict.
     """
     if trials < 1:
         raise UserError(f"--trials must be at least 1, got {trials}.")
+    cores = usable_cores()
+    if not 1 <= workers <= max(2, cores):
+        raise UserError(f"--workers must lie in 1..{max(2, cores)} on this machine ({cores} CPU cores), got {workers}.")
     dev = foretac.resolve_device(device)
+    if workers > 1 and (make_env is not None or dev.type != "cpu"):
+        raise UserError("--workers > 1 runs simulated episodes in parallel CPU processes; use --workers 1 with "
+                        + ("the real cell." if make_env is not None else "a GPU."))
     model, cfg, ck = foretac.load_checkpoint(ckpt, dev)
     policy = Policy.from_loaded(model, cfg, ck, dev, replan, ensemble, noise, ensemble_dims)
     base = cfg.eval.seed if seed is None else seed
@@ -373,13 +428,12 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
     if used:
         raise UserError(f"evaluation seed {min(used)} was used to collect the training data; pass a --seed far from "
                         f"the collection seeds (default {EvalConfig().seed}).")
-    sim_cfg = None
-    if make_env is None:
-        settings = {**trained_sim_settings(ck), **(sim_overrides or {})}
-        sim_cfg = sim.config_from(settings) if settings else None
+    sim_settings = {} if make_env is not None else {**trained_sim_settings(ck), **(sim_overrides or {})}
+    if sim_settings:
+        sim.config_from(sim_settings)  # a bad field fails here, before any folder is made
     run_id = {"ckpt": str(ckpt), "ckpt_step": int(ck["step"]), "condition": condition, "replan": policy.replan,
               "ensemble": policy.ensemble, "ensemble_dims": policy.ensemble_dims, "noise": policy.noise,
-              "sim": sim_overrides or None}
+              "sim": sim_overrides or None, "workers": workers}
     out = Path(out_dir)
     log = out / "episodes.jsonl"
     done = {}
@@ -392,48 +446,41 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
             differs = [k for k, v in run_id.items() if r.get(k, RUN_ID_DEFAULTS.get(k)) != v]
             if differs:
                 k = differs[0]
-                raise UserError(f"'{log}' holds episodes run with {k}={r.get(k)!r} (this run: {run_id[k]!r}); "
-                                f"pass another --out, or the same settings to resume.")
+                raise UserError(f"'{log}' holds episodes run with {k}={r.get(k, RUN_ID_DEFAULTS.get(k))!r} (this run: "
+                                f"{run_id[k]!r}); pass another --out, or the same settings to resume.")
             done[(r["task"], r["seed"])] = r
     output_dir(out, "evaluation results")
-    offsets = cfg.model.forecast_offsets
-    rows = []
-    total = len(tasks) * trials
-    bar = tqdm(total=total, desc=f"eval {cfg.model.variant}", unit="ep", disable=not progress)
-    for ti, task in enumerate(tasks):
-        env = None
-        try:
-            for s in seeds[task]:
-                if (task, s) in done:
-                    rows.append(done[(task, s)])
-                    bar.update(1)
-                    continue
-                if env is None:
-                    env = make_env(task) if make_env else sim.Env(task, condition=condition,
-                                                                  image_size=cfg.model.image_size, config=sim_cfg)
-                t0 = time.perf_counter()
-                r = rollout(env, policy, s, record=record_dir is not None)
-                e = forecast_errors(policy.forecasts, r["tactile"], offsets) if cfg.model.uses_forecast else np.zeros((0, 4))
-                rec = {**run_id, "variant": cfg.model.variant, "task": task, "seed": s,
-                       "success": r["success"], "steps": r["steps"], "wall_s": round(time.perf_counter() - t0, 2),
-                       "forecast_mae": e.mean(0).tolist() if len(e) else None, "forecast_n": int(len(e)),
-                       "info": {k: v for k, v in r["info"].items() if isinstance(v, (bool, int, float, str))}}
-                if r["hidden"] is not None:
-                    rec["hidden"] = r["hidden"]
-                append_jsonl(log, rec)
-                rows.append(rec)
-                if record_dir is not None:
-                    outcome = "success" if r["success"] else f"failed: {r['info'].get('failure') or 'not done in time'}"
-                    write_gif(Path(record_dir) / f"{task}_{s}_{'ok' if r['success'] else 'fail'}.gif", r["frames"],
-                              title=f"{task} · {cfg.model.variant}", outcome=outcome, forecasts=policy.forecasts,
-                              tactile=r["tactile"], offsets=offsets if policy.forecasts else ())
-                bar.update(1)
-                bar.set_postfix(success=f"{sum(x['success'] for x in rows)}/{len(rows)}")
-        finally:
-            # On every way out (Ctrl-C or an error in the policy too): a real cell's close() stops the arm.
-            if env is not None:
-                env.close()
-    bar.close()
+    todo = [(task, s) for task in tasks for s in seeds[task] if (task, s) not in done]
+    settings = {"replan": policy.replan, "ensemble": policy.ensemble, "noise": policy.noise,
+                "ensemble_dims": policy.ensemble_dims}
+    threads = max(1, torch.get_num_threads() // workers) if workers > 1 else 0
+    bar = tqdm(total=len(tasks) * trials, initial=len(tasks) * trials - len(todo), desc=f"eval {cfg.model.variant}",
+               unit="ep", disable=not progress)
+    new, ok = [], sum(done[k]["success"] for task in tasks for k in ((task, s) for s in seeds[task]) if k in done)
+    pool = None  # started at the first episode to run: a finished evaluation starts nothing
+    try:
+        pending = list(reversed(todo))
+        inflight = 0
+        while pending or inflight:
+            while pending and inflight < workers:
+                pool = pool or make_pool(workers, _EpisodeRunner, str(ckpt), str(dev), settings, run_id, condition,
+                                         sim_settings, None if record_dir is None else str(record_dir), threads,
+                                         make_env, what="eval")
+                pool.submit(pending.pop())
+                inflight += 1
+            rec = pool.get()
+            inflight -= 1
+            append_jsonl(log, rec)
+            new.append(rec)
+            bar.update(1)
+            ok += rec["success"]
+            bar.set_postfix(success=f"{ok}/{bar.n}")
+    finally:
+        if pool is not None:  # on every way out (Ctrl-C or an error in the policy too)
+            pool.close()
+        bar.close()
+    got = {**done, **{(r["task"], r["seed"]): r for r in new}}
+    rows = [got[(task, s)] for task in tasks for s in seeds[task]]
     results = summarize(rows, tasks, cfg.model.variant, condition, str(ckpt))
     results["ckpt_step"] = int(ck["step"])
     ds = heldout_dataset(policy.model, policy.normalizer, ck["extra"].get("val_files", []))

@@ -95,6 +95,7 @@ def test_user_errors_exit_2_with_one_sentence(dataset, trained, tmp_path, capsys
         (["eval", "--ckpt", ckpt, "--tasks", "peg", "--trials", "0", "--out", str(tmp_path / "o")], "--trials"),
         (["eval", "--ckpt", ckpt, "--tasks", "peg", "--replan", "0", "--out", str(tmp_path / "o")], "replan 0"),
         (["eval", "--ckpt", ckpt, "--tasks", "peg", "--ensemble", "20", "--out", str(tmp_path / "o")], "ensemble"),
+        (["eval", "--ckpt", ckpt, "--tasks", "peg", "--workers", "0", "--out", str(tmp_path / "o")], "--workers"),
         (["train", "--data", str(dataset), "--out", str(tmp_path / "o"), "--config", str(SMOKE), "--set", "model.n_cams=3"],
          "n_cams=2"),
         (["train", "--data", str(dataset), "--out", str(tmp_path / "o"), "--config", str(SMOKE), "--set", "model.state_dim=8"],

@@ -512,10 +512,11 @@ def test_policy_and_evaluate_resume(dataset, tmp_path):
         with pytest.raises(UserError, match=key):
             evaluate.evaluate(ck, ["peg", "chip"], 2, out, make_env=lambda task: 1 / 0, progress=False, **kw)
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 4
-    # lines written before `ensemble_dims` existed resume as run with its default
+    # lines written before `ensemble_dims` and `workers` existed resume as run with their defaults
     lines = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
-    (out / "episodes.jsonl").write_text("".join(json.dumps({k: v for k, v in r.items() if k != "ensemble_dims"}) + "\n"
-                                                for r in lines))
+    assert all(r["workers"] == 1 for r in lines)
+    (out / "episodes.jsonl").write_text("".join(json.dumps({k: v for k, v in r.items() if k not in ("ensemble_dims", "workers")})
+                                                + "\n" for r in lines))
     res3 = evaluate.evaluate(ck, ["peg", "chip"], 2, out, make_env=lambda task: 1 / 0, progress=False, replan=5)
     assert res3["tasks"] == res["tasks"]
     table = evaluate.results_table([res]).splitlines()
@@ -528,6 +529,40 @@ def test_policy_and_evaluate_resume(dataset, tmp_path):
     # the line env gives no info["failure"]: its failed episodes count as "unknown"
     assert res["failures"] == {"peg": {"unknown": 2}, "chip": {"unknown": 2}}
     assert table[7] == "foretac (normal): failures: peg 2 unknown; chip 2 unknown"
+
+
+@pytest.mark.slow
+def test_parallel_workers_give_the_episodes_of_one_process(dataset, tmp_path):
+    """eval --workers 2: two spawned simulator processes, one torch thread each, write the records (and GIFs)
+    that one process with one thread writes, in any order; a resume with other workers is refused."""
+    train.train(dataset, tmp_path / "p", smoke_cfg("train.steps=4"), progress=False)
+    ck = tmp_path / "p" / "last.pt"
+    short = {"max_steps": {"peg": 24, "chip": 24}}  # forecasts of the first steps end inside
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        one = evaluate.evaluate(ck, ["peg", "chip"], 2, tmp_path / "one", progress=False, replan=1, ensemble=0.01,
+                                sim_overrides=short, record_dir=tmp_path / "gifs1")
+        two = evaluate.evaluate(ck, ["peg", "chip"], 2, tmp_path / "two", progress=False, replan=1, ensemble=0.01,
+                                sim_overrides=short, record_dir=tmp_path / "gifs2", workers=2)
+    finally:
+        torch.set_num_threads(threads)
+
+    def records(folder: Path) -> dict:
+        rows = [json.loads(x) for x in (folder / "episodes.jsonl").read_text().splitlines()]
+        return {(r["task"], r["seed"]): {k: v for k, v in r.items() if k not in ("wall_s", "workers")} for r in rows}
+
+    assert len(records(tmp_path / "one")) == 4 and records(tmp_path / "one") == records(tmp_path / "two")
+    assert one["tasks"] == two["tasks"] and one["forecast_mae_rollout"] == two["forecast_mae_rollout"]
+    assert sorted(p.name for p in (tmp_path / "gifs1").iterdir()) == sorted(p.name for p in (tmp_path / "gifs2").iterdir())
+    with pytest.raises(UserError, match="workers=2"):
+        evaluate.evaluate(ck, ["peg", "chip"], 2, tmp_path / "two", progress=False, replan=1, ensemble=0.01,
+                          sim_overrides=short)
+    with pytest.raises(UserError, match="--workers 1 with the real cell"):
+        evaluate.evaluate(ck, ["peg"], 1, tmp_path / "x", make_env=lambda task: _LineEnv(), progress=False, workers=2)
+    with pytest.raises(UserError, match="--workers must lie in"):
+        evaluate.evaluate(ck, ["peg"], 1, tmp_path / "x", progress=False, workers=0)
+    assert not (tmp_path / "x").exists()
 
 
 def test_hidden_thirds_bin_episodes_by_their_hidden_variable():
