@@ -77,13 +77,15 @@ class Preset:
     sim: tuple[tuple[str, Any], ...] = (("pose_scale", 0.0),)  # SimConfig of collection and evaluation
     eval_sim: tuple[tuple[str, Any], ...] = ()  # SimConfig on top, for evaluation only
     overrides: tuple[str, ...] = ()  # config overrides of every run, under --set
+    eval_workers: int | None = None  # evaluation episodes at a time (None: evaluate.auto_workers)
 
 
 PRESETS = {
     # Minutes on a laptop CPU; what the tests run. Its numbers measure nothing: a tiny model, a few
     # steps, one trial, episodes cut at 60 steps.
     "quick": Preset(config="smoke.yaml", episodes=2, steps=4, finetune_steps=2, lora_rank=4, trials=1, headline_seeds=2,
-                    eval_sim=(("max_steps", {t: 60 for t in TASKS}),), overrides=("train.val_fraction=0.5",)),
+                    eval_sim=(("max_steps", {t: 60 for t in TASKS}),), overrides=("train.val_fraction=0.5",),
+                    eval_workers=1),  # episodes of 60 steps: a worker process would take longer to start
     # The paper's protocol at the project's CPU size: 70 demonstrations a task, 20 trials a task.
     "paper": Preset(config="default.yaml", episodes=70, steps=12000, finetune_steps=4000, lora_rank=8, trials=20,
                     headline_seeds=3),
@@ -149,7 +151,7 @@ def evaluate_or_reuse(last: Path, trials: int, out: Path, condition: str, device
             res["average"]["trials"] == trials * len(TASKS):
         return res, True
     return evaluate.evaluate(last, TASKS, trials, out, condition=condition, device=device, progress=progress,
-                             sim_overrides=dict(preset.eval_sim) or None), False
+                             sim_overrides=dict(preset.eval_sim) or None, workers=preset.eval_workers), False
 
 
 def run_experts(preset: Preset, conditions: Sequence[str], progress: bool) -> dict:

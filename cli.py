@@ -108,10 +108,10 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--noise", choices=("fresh", "fixed"), default=None,
                    help="a new flow-noise draw per query, or the same draw all episode (default: eval.noise)")
     p.add_argument("--record", default=None, metavar="DIR", help="write one GIF per episode here")
-    p.add_argument("--workers", type=int, default=1,
+    p.add_argument("--workers", type=int, default=None,
                    help="simulator processes rolling out episodes in parallel on the CPU, the torch threads shared "
-                        "among them (2 on 2 cores is about twice as fast; recorded with the run, as the thread "
-                        "count changes the rollouts)")
+                        "among them (default: 2 on a CPU with 2 cores or more, else 1; recorded with the run, as "
+                        "the thread count changes the rollouts)")
     p.add_argument("--out", default=None, help="results folder (default: beside the checkpoint, eval_<condition>)")
     p.add_argument("--env", choices=("sim", "real"), default="sim")
     p.add_argument("--robot", default="configs/robot.yaml", help="robot config for --env real")

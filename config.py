@@ -293,10 +293,11 @@ class TrainConfig:
 class EvalConfig:
     """Closed-loop evaluation in the simulator."""
 
-    replan: int = 10  # query the policy every `replan` steps and execute its chunk in between
+    replan: int = 1  # query the policy every `replan` steps (1: every step, for ensembling; 10: chunks of 10)
     trials: int = 20
     seed: int = 1_000_000_000  # evaluation seeds start here; `collect` seeds (seed·10⁶ + …) stay below it for --seed < 1000
-    ensemble: float = 0.0  # temporal ensembling weight m (ACT: 0.01); 0 executes the newest chunk as it is;
+    ensemble: float = 0.01  # temporal ensembling weight m (ACT's 0.01, the default since it won 93 episodes to
+    #   47 over six checkpoints, results/ 2026-12-18); 0 executes the newest chunk as it is;
     #   m > 0 weights older predictions more (ACT), m < 0 newer ones
     ensemble_dims: Literal["all", "arm"] = "all"  # what ensembling averages: every action dim, or the six arm
     #   dims only, the gripper then coming from the newest chunk (an average of "closed" and "open"

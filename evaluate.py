@@ -391,11 +391,18 @@ class _EpisodeRunner:
             env.close()
 
 
+def auto_workers(device: torch.device, make_env: Callable | None = None) -> int:
+    """Episodes at a time when none is asked for: 2 in the simulator on a CPU with two cores or more (a
+    rollout keeps one core busy between its small model calls, so two roll out about twice as fast), else
+    1 (the real cell, a GPU)."""
+    return 2 if make_env is None and device.type == "cpu" and usable_cores() >= 2 else 1
+
+
 def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str | Path, condition: str = "normal",
              seed: int | None = None, record_dir: str | Path | None = None, device: str = "auto",
              replan: int | None = None, make_env: Callable | None = None, progress: bool = True,
              ensemble: float | None = None, noise: str | None = None, sim_overrides: dict | None = None,
-             ensemble_dims: str | None = None, workers: int = 1) -> dict:
+             ensemble_dims: str | None = None, workers: int | None = None) -> dict:
     """Closed-loop success of a checkpoint on `tasks` × `trials`; results appended as they come.
 
     The simulator is set up as it was for the training data (the checkpoint's `sim_config`), with
@@ -404,7 +411,8 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
     `workers` > 1 rolls episodes out in that many simulator processes on the CPU, each with its share of
     the torch threads (1 on 2 cores): every episode depends on its seed alone, so the records are those
     of a single process running with that many threads; the run is recorded with its `workers`, as a
-    different thread count changes the floating-point sums and so the rollouts.
+    different thread count changes the floating-point sums and so the rollouts. None: as the episodes
+    already in `out_dir` were run, else `auto_workers`.
 
     `out_dir/episodes.jsonl` gets one line per finished episode; a rerun with the same arguments
     skips the episodes already there, so a crash loses at most the running ones. Writes
@@ -413,9 +421,20 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
     if trials < 1:
         raise UserError(f"--trials must be at least 1, got {trials}.")
     cores = usable_cores()
+    dev = foretac.resolve_device(device)
+    out = Path(out_dir)
+    log = out / "episodes.jsonl"
+    lines = []
+    if log.exists():
+        for line in log.read_text().splitlines():
+            try:
+                lines.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue  # a line cut by a crash: that episode runs again
+    if workers is None:  # as the episodes already there were run, else what suits this machine
+        workers = lines[0].get("workers", RUN_ID_DEFAULTS["workers"]) if lines else auto_workers(dev, make_env)
     if not 1 <= workers <= max(2, cores):
         raise UserError(f"--workers must lie in 1..{max(2, cores)} on this machine ({cores} CPU cores), got {workers}.")
-    dev = foretac.resolve_device(device)
     if workers > 1 and (make_env is not None or dev.type != "cpu"):
         raise UserError("--workers > 1 runs simulated episodes in parallel CPU processes; use --workers 1 with "
                         + ("the real cell." if make_env is not None else "a GPU."))
@@ -434,21 +453,14 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
     run_id = {"ckpt": str(ckpt), "ckpt_step": int(ck["step"]), "condition": condition, "replan": policy.replan,
               "ensemble": policy.ensemble, "ensemble_dims": policy.ensemble_dims, "noise": policy.noise,
               "sim": sim_overrides or None, "workers": workers}
-    out = Path(out_dir)
-    log = out / "episodes.jsonl"
     done = {}
-    if log.exists():
-        for line in log.read_text().splitlines():
-            try:
-                r = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # a line cut by a crash: that episode runs again
-            differs = [k for k, v in run_id.items() if r.get(k, RUN_ID_DEFAULTS.get(k)) != v]
-            if differs:
-                k = differs[0]
-                raise UserError(f"'{log}' holds episodes run with {k}={r.get(k, RUN_ID_DEFAULTS.get(k))!r} (this run: "
-                                f"{run_id[k]!r}); pass another --out, or the same settings to resume.")
-            done[(r["task"], r["seed"])] = r
+    for r in lines:
+        differs = [k for k, v in run_id.items() if r.get(k, RUN_ID_DEFAULTS.get(k)) != v]
+        if differs:
+            k = differs[0]
+            raise UserError(f"'{log}' holds episodes run with {k}={r.get(k, RUN_ID_DEFAULTS.get(k))!r} (this run: "
+                            f"{run_id[k]!r}); pass another --out, or the same settings to resume.")
+        done[(r["task"], r["seed"])] = r
     output_dir(out, "evaluation results")
     todo = [(task, s) for task in tasks for s in seeds[task] if (task, s) not in done]
     settings = {"replan": policy.replan, "ensemble": policy.ensemble, "noise": policy.noise,

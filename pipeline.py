@@ -41,6 +41,7 @@ DEMO = {  # a setting small enough for a few CPU minutes that still runs every s
     # Objects and start poses at their nominal places (the hidden variables still change every episode):
     # finding objects offset by the full task's 2-4 cm from 64-pixel images takes more demonstrations.
     "sim": {"pose_scale": 0.0},
+    "workers": None,  # evaluation episodes at a time (None: evaluate.auto_workers, 2 on a 2-core CPU)
 }
 
 
@@ -82,7 +83,8 @@ def demo(out_dir: str | Path, device: str = "auto", settings: dict | None = None
     if not (resume and foretac.read_checkpoint(last)["step"] >= cfg.train.steps):
         train.train(out / "data", run, cfg, resume=resume, progress=progress)
     print(f"[3/3] evaluating {s['trials']} closed-loop trials per task -> {run / 'eval_normal'}")
-    res = evaluate.evaluate(last, s["tasks"], s["trials"], run / "eval_normal", device=device, progress=progress)
+    res = evaluate.evaluate(last, s["tasks"], s["trials"], run / "eval_normal", device=device, progress=progress,
+                            workers=s["workers"])
     print(evaluate.results_table([res]))
     print(f"done in {time.perf_counter() - t0:.0f} s. data: {out / 'data'}  checkpoint: {last}  "
           f"results: {run / 'eval_normal' / 'results.json'}")

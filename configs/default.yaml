@@ -36,5 +36,9 @@ train:
   ema_decay: 0.999
   seed: 0
 eval:
-  replan: 10
+  # ACT's temporal ensembling: query every step, average every stored chunk's prediction for it, the
+  # i-th oldest weighted exp(-0.01 i). On six paper-size checkpoints 93 evaluation episodes succeeded
+  # only so and 47 only in chunks of 10 (results/, 2026-12-18); --replan 10 --ensemble 0 gives chunks.
+  replan: 1
+  ensemble: 0.01
   trials: 20

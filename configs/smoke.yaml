@@ -28,3 +28,4 @@ train:
   val_batches: 1
 eval:
   replan: 4
+  ensemble: 0.0  # the tests' rollouts execute chunks of 4 unless they ask for ensembling

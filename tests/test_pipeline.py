@@ -542,7 +542,7 @@ def test_parallel_workers_give_the_episodes_of_one_process(dataset, tmp_path):
     torch.set_num_threads(1)
     try:
         one = evaluate.evaluate(ck, ["peg", "chip"], 2, tmp_path / "one", progress=False, replan=1, ensemble=0.01,
-                                sim_overrides=short, record_dir=tmp_path / "gifs1")
+                                sim_overrides=short, record_dir=tmp_path / "gifs1", workers=1)
         two = evaluate.evaluate(ck, ["peg", "chip"], 2, tmp_path / "two", progress=False, replan=1, ensemble=0.01,
                                 sim_overrides=short, record_dir=tmp_path / "gifs2", workers=2)
     finally:
@@ -557,7 +557,12 @@ def test_parallel_workers_give_the_episodes_of_one_process(dataset, tmp_path):
     assert sorted(p.name for p in (tmp_path / "gifs1").iterdir()) == sorted(p.name for p in (tmp_path / "gifs2").iterdir())
     with pytest.raises(UserError, match="workers=2"):
         evaluate.evaluate(ck, ["peg", "chip"], 2, tmp_path / "two", progress=False, replan=1, ensemble=0.01,
-                          sim_overrides=short)
+                          sim_overrides=short, workers=1)
+    # without --workers a rerun resumes as the folder's episodes were run (one worker there, where this
+    # machine would otherwise pick two): nothing is refused or rolled out again
+    again = evaluate.evaluate(ck, ["peg", "chip"], 2, tmp_path / "one", progress=False, replan=1, ensemble=0.01,
+                              sim_overrides=short)
+    assert again["tasks"] == one["tasks"] and len((tmp_path / "one" / "episodes.jsonl").read_text().splitlines()) == 4
     with pytest.raises(UserError, match="--workers 1 with the real cell"):
         evaluate.evaluate(ck, ["peg"], 1, tmp_path / "x", make_env=lambda task: _LineEnv(), progress=False, workers=2)
     with pytest.raises(UserError, match="--workers must lie in"):
@@ -643,7 +648,7 @@ def test_policy_keeps_tactile_history_and_executes_the_chunk_in_order(dataset, t
 @pytest.mark.slow
 def test_demo_runs_every_stage_with_its_sim_settings(tmp_path):
     """pipeline.demo on a tiny setting: the demo's sim settings reach collection and evaluation."""
-    settings = {"tasks": ("peg",), "episodes": 1, "steps": 2, "trials": 1,
+    settings = {"tasks": ("peg",), "episodes": 1, "steps": 2, "trials": 1, "workers": 1,
                 "overrides": ["model.width=32", "model.expert_width=32", "model.n_heads=2", "train.batch_size=4",
                               "train.warmup_steps=1", "train.val_every=2", "train.ckpt_every=2"]}
     res = pipeline.demo(tmp_path, device="cpu", settings=settings, progress=False)
