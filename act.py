@@ -21,7 +21,8 @@ Deviations from the published ACT, each for the same reason as the VLA family's 
   ACT's own (its defaults: 32 and 10).
 
 Rollout settings are not part of the network: `config.variant_overrides("act")` gives ACT's
-(`eval.replan=1`, `eval.ensemble=0.01`), which `cli.py train` and `bench` apply unless overridden;
+(`eval.replan=1`, `eval.ensemble=0.01`, since 2026-12-20 also every variant's default, kept here so that
+ACT rolls out as ACT whatever the default), which `cli.py train` and `bench` apply unless overridden;
 `evaluate.Policy` implements the ensembling. Shape letters are those of foretac.py's glossary, plus
 Z the latent size.
 """

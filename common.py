@@ -371,12 +371,13 @@ class ProcessPool:
             except queue.Empty:
                 dead = [p.exitcode for p in self.procs if p.exitcode is not None]
                 if dead:
-                    raise UserError(f"a {self.what} worker died (exit code {dead[0]}; -9 is usually out of memory); "
-                                    f"whole episodes are kept, rerun the same command to resume.") from None
+                    raise UserError(f"a worker of {self.what} died (exit code {dead[0]}; -9 is usually out of "
+                                    f"memory); whole episodes are kept: rerun the same command to resume, or with "
+                                    f"fewer workers into another --out.") from None
         if kind == "user":
             raise UserError(payload)
         if kind == "error":
-            raise RuntimeError(f"a {self.what} worker failed:\n{payload}")
+            raise RuntimeError(f"a worker of {self.what} failed:\n{payload}")
         return payload
 
     def close(self) -> None:

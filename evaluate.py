@@ -340,23 +340,26 @@ def trained_sim_settings(ck: dict) -> dict:
     return json.loads(raw) if raw not in (None, "null") else {}
 
 
-# What an episode line written before a run_id key existed was run with.
-RUN_ID_DEFAULTS = {"ensemble_dims": "all", "workers": 1}
+# What an episode line written before a run_id key existed was run with; "threads" (torch threads per
+# rollout) was not recorded before it, so such lines resume whatever this run's.
+RUN_ID_DEFAULTS = {"ensemble_dims": "all", "workers": 1, "threads": None}
 
 
 class _EpisodeRunner:
     """Rolls out evaluation episodes (task, seed) -> their episodes.jsonl record, in this process or in
     a pool worker (common.make_pool): its own Policy of the checkpoint, the env of the current task
     (closed when the task changes and at `close`; a real cell's close() stops the arm), GIFs when
-    `record_dir` is set. `threads` > 0 sets this process's torch threads (a worker's share of the cores)."""
+    `record_dir` is set. A worker sets its torch threads to `threads` and loads the checkpoint; in this
+    process the caller's `policy` is used."""
 
     def __init__(self, ckpt: str, device: str, settings: dict, run_id: dict, condition: str, sim_settings: dict,
-                 record_dir: str | None, threads: int = 0, make_env: Callable | None = None):
-        if threads > 0:
+                 record_dir: str | None, threads: int, make_env: Callable | None = None, policy: Policy | None = None):
+        if policy is None:
             torch.set_num_threads(threads)
-        self.dev = torch.device(device)
-        model, self.cfg, ck = foretac.load_checkpoint(ckpt, self.dev)
-        self.policy = Policy.from_loaded(model, self.cfg, ck, self.dev, **settings)
+            dev = torch.device(device)
+            model, cfg, ck = foretac.load_checkpoint(ckpt, dev)
+            policy = Policy.from_loaded(model, cfg, ck, dev, **settings)
+        self.policy, self.m = policy, policy.model.cfg
         self.run_id, self.condition, self.record_dir, self.make_env = run_id, condition, record_dir, make_env
         self.sim_cfg = sim.config_from(sim_settings) if sim_settings and make_env is None else None
         self.task, self.env = None, None
@@ -366,13 +369,14 @@ class _EpisodeRunner:
         if task != self.task:
             self.close()
             self.env = self.make_env(task) if self.make_env else sim.Env(
-                task, condition=self.condition, image_size=self.cfg.model.image_size, config=self.sim_cfg)
+                task, condition=self.condition, image_size=self.m.image_size, config=self.sim_cfg)
             self.task = task
-        m, policy = self.cfg.model, self.policy
+        m, policy = self.m, self.policy
         t0 = time.perf_counter()
         r = rollout(self.env, policy, s, record=self.record_dir is not None)
         e = forecast_errors(policy.forecasts, r["tactile"], m.forecast_offsets) if m.uses_forecast else np.zeros((0, 4))
-        rec = {**self.run_id, "variant": m.variant, "task": task, "seed": s,
+        rec = {**self.run_id, "threads": torch.get_num_threads(),  # as this process rolled it out
+               "variant": m.variant, "task": task, "seed": s,
                "success": r["success"], "steps": r["steps"], "wall_s": round(time.perf_counter() - t0, 2),
                "forecast_mae": e.mean(0).tolist() if len(e) else None, "forecast_n": int(len(e)),
                "info": {k: v for k, v in r["info"].items() if isinstance(v, (bool, int, float, str))}}
@@ -431,13 +435,18 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
                 lines.append(json.loads(line))
             except json.JSONDecodeError:
                 continue  # a line cut by a crash: that episode runs again
+    adopted = workers is None and bool(lines)
     if workers is None:  # as the episodes already there were run, else what suits this machine
         workers = lines[0].get("workers", RUN_ID_DEFAULTS["workers"]) if lines else auto_workers(dev, make_env)
+    src = f" (the episodes in '{log}' were run with {workers})" if adopted else ""
     if not 1 <= workers <= max(2, cores):
-        raise UserError(f"--workers must lie in 1..{max(2, cores)} on this machine ({cores} CPU cores), got {workers}.")
+        raise UserError(f"--workers must lie in 1..{max(2, cores)} on this machine ({cores} CPU cores), got {workers}"
+                        f"{src}; pass --workers with another --out.")
     if workers > 1 and (make_env is not None or dev.type != "cpu"):
-        raise UserError("--workers > 1 runs simulated episodes in parallel CPU processes; use --workers 1 with "
-                        + ("the real cell." if make_env is not None else "a GPU."))
+        raise UserError(f"--workers {workers}{src} runs simulated episodes in parallel CPU processes; use --workers 1 "
+                        + ("with the real cell" if make_env is not None else "or --device cpu on a GPU machine")
+                        + (", into another --out." if adopted else "."))
+    threads = max(1, torch.get_num_threads() // workers)  # torch threads of each rollout
     model, cfg, ck = foretac.load_checkpoint(ckpt, dev)
     policy = Policy.from_loaded(model, cfg, ck, dev, replan, ensemble, noise, ensemble_dims)
     base = cfg.eval.seed if seed is None else seed
@@ -452,20 +461,21 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
         sim.config_from(sim_settings)  # a bad field fails here, before any folder is made
     run_id = {"ckpt": str(ckpt), "ckpt_step": int(ck["step"]), "condition": condition, "replan": policy.replan,
               "ensemble": policy.ensemble, "ensemble_dims": policy.ensemble_dims, "noise": policy.noise,
-              "sim": sim_overrides or None, "workers": workers}
+              "sim": sim_overrides or None, "workers": workers, "threads": threads}
     done = {}
     for r in lines:
-        differs = [k for k, v in run_id.items() if r.get(k, RUN_ID_DEFAULTS.get(k)) != v]
+        differs = [k for k, v in run_id.items()
+                   if r.get(k, RUN_ID_DEFAULTS.get(k)) != v and not (k not in r and RUN_ID_DEFAULTS.get(k, v) is None)]
         if differs:
             k = differs[0]
-            raise UserError(f"'{log}' holds episodes run with {k}={r.get(k, RUN_ID_DEFAULTS.get(k))!r} (this run: "
-                            f"{run_id[k]!r}); pass another --out, or the same settings to resume.")
+            why = " torch threads per rollout, from --workers and this machine's cores," if k == "threads" else ""
+            raise UserError(f"'{log}' holds episodes run with {k}={r.get(k, RUN_ID_DEFAULTS.get(k))!r} (this run's"
+                            f"{why}: {run_id[k]!r}); pass another --out, or the same settings to resume.")
         done[(r["task"], r["seed"])] = r
     output_dir(out, "evaluation results")
     todo = [(task, s) for task in tasks for s in seeds[task] if (task, s) not in done]
     settings = {"replan": policy.replan, "ensemble": policy.ensemble, "noise": policy.noise,
                 "ensemble_dims": policy.ensemble_dims}
-    threads = max(1, torch.get_num_threads() // workers) if workers > 1 else 0
     bar = tqdm(total=len(tasks) * trials, initial=len(tasks) * trials - len(todo), desc=f"eval {cfg.model.variant}",
                unit="ep", disable=not progress)
     new, ok = [], sum(done[k]["success"] for task in tasks for k in ((task, s) for s in seeds[task]) if k in done)
@@ -477,7 +487,7 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
             while pending and inflight < workers:
                 pool = pool or make_pool(workers, _EpisodeRunner, str(ckpt), str(dev), settings, run_id, condition,
                                          sim_settings, None if record_dir is None else str(record_dir), threads,
-                                         make_env, what="eval")
+                                         make_env, policy if workers == 1 else None, what="eval")
                 pool.submit(pending.pop())
                 inflight += 1
             rec = pool.get()

@@ -839,7 +839,8 @@ def reshaped_tensors(own: dict[str, torch.Tensor], other: dict[str, torch.Tensor
 
 # Config keys added after checkpoints were written, each with the value that reproduces the code those
 # checkpoints were trained with (the key's absence is that code): (section, key, value before the key).
-ADDED_KEYS = (("model", "expert_conditioning", "time"),)  # before it, the expert read the flow time only
+ADDED_KEYS = (("model", "expert_conditioning", "time"),  # before it, the expert read the flow time only
+              ("eval", "ensemble", 0.0))  # before it, every rollout executed chunks (now ensembled by default)
 
 
 def checkpoint_config(ck: dict) -> Config:

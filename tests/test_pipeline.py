@@ -19,6 +19,7 @@ import pytest
 import torch
 
 import collect
+import common
 import data
 import evaluate
 import foretac
@@ -512,10 +513,11 @@ def test_policy_and_evaluate_resume(dataset, tmp_path):
         with pytest.raises(UserError, match=key):
             evaluate.evaluate(ck, ["peg", "chip"], 2, out, make_env=lambda task: 1 / 0, progress=False, **kw)
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 4
-    # lines written before `ensemble_dims` and `workers` existed resume as run with their defaults
+    # lines written before `ensemble_dims`, `workers` and `threads` existed resume as run with their defaults
     lines = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
-    assert all(r["workers"] == 1 for r in lines)
-    (out / "episodes.jsonl").write_text("".join(json.dumps({k: v for k, v in r.items() if k not in ("ensemble_dims", "workers")})
+    assert all(r["workers"] == 1 and r["threads"] == torch.get_num_threads() for r in lines)
+    (out / "episodes.jsonl").write_text("".join(json.dumps({k: v for k, v in r.items()
+                                                            if k not in ("ensemble_dims", "workers", "threads")})
                                                 + "\n" for r in lines))
     res3 = evaluate.evaluate(ck, ["peg", "chip"], 2, out, make_env=lambda task: 1 / 0, progress=False, replan=5)
     assert res3["tasks"] == res["tasks"]
@@ -532,25 +534,37 @@ def test_policy_and_evaluate_resume(dataset, tmp_path):
 
 
 @pytest.mark.slow
-def test_parallel_workers_give_the_episodes_of_one_process(dataset, tmp_path):
+def test_parallel_workers_give_the_episodes_of_one_process(dataset, tmp_path, monkeypatch):
     """eval --workers 2: two spawned simulator processes, one torch thread each, write the records (and GIFs)
     that one process with one thread writes, in any order; a resume with other workers is refused."""
     train.train(dataset, tmp_path / "p", smoke_cfg("train.steps=4"), progress=False)
     ck = tmp_path / "p" / "last.pt"
     short = {"max_steps": {"peg": 24, "chip": 24}}  # forecasts of the first steps end inside
+    pools = []
+
+    class CountedPool(common.ProcessPool):
+        def __init__(self, n, *args, **kw):
+            pools.append(n)
+            super().__init__(n, *args, **kw)
+
+    monkeypatch.setattr(common, "ProcessPool", CountedPool)
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        one = evaluate.evaluate(ck, ["peg", "chip"], 2, tmp_path / "one", progress=False, replan=1, ensemble=0.01,
-                                sim_overrides=short, record_dir=tmp_path / "gifs1", workers=1)
+    torch.set_num_threads(2)
+    try:  # two workers of one thread each, against one process set to one thread
         two = evaluate.evaluate(ck, ["peg", "chip"], 2, tmp_path / "two", progress=False, replan=1, ensemble=0.01,
                                 sim_overrides=short, record_dir=tmp_path / "gifs2", workers=2)
+        torch.set_num_threads(1)
+        one = evaluate.evaluate(ck, ["peg", "chip"], 2, tmp_path / "one", progress=False, replan=1, ensemble=0.01,
+                                sim_overrides=short, record_dir=tmp_path / "gifs1", workers=1)
     finally:
         torch.set_num_threads(threads)
+    assert pools == [2]  # the parallel run did start two processes, the other none
 
     def records(folder: Path) -> dict:
         rows = [json.loads(x) for x in (folder / "episodes.jsonl").read_text().splitlines()]
         return {(r["task"], r["seed"]): {k: v for k, v in r.items() if k not in ("wall_s", "workers")} for r in rows}
+
+    assert {r["threads"] for r in records(tmp_path / "two").values()} == {1}
 
     assert len(records(tmp_path / "one")) == 4 and records(tmp_path / "one") == records(tmp_path / "two")
     assert one["tasks"] == two["tasks"] and one["forecast_mae_rollout"] == two["forecast_mae_rollout"]
@@ -558,16 +572,55 @@ def test_parallel_workers_give_the_episodes_of_one_process(dataset, tmp_path):
     with pytest.raises(UserError, match="workers=2"):
         evaluate.evaluate(ck, ["peg", "chip"], 2, tmp_path / "two", progress=False, replan=1, ensemble=0.01,
                           sim_overrides=short, workers=1)
-    # without --workers a rerun resumes as the folder's episodes were run (one worker there, where this
-    # machine would otherwise pick two): nothing is refused or rolled out again
-    again = evaluate.evaluate(ck, ["peg", "chip"], 2, tmp_path / "one", progress=False, replan=1, ensemble=0.01,
+    # without --workers a rerun resumes as the folder's episodes were run: nothing is refused or rolled out again
+    again = evaluate.evaluate(ck, ["peg", "chip"], 2, tmp_path / "two", progress=False, replan=1, ensemble=0.01,
                               sim_overrides=short)
-    assert again["tasks"] == one["tasks"] and len((tmp_path / "one" / "episodes.jsonl").read_text().splitlines()) == 4
+    assert again["tasks"] == two["tasks"] and len((tmp_path / "two" / "episodes.jsonl").read_text().splitlines()) == 4
+    assert pools == [2]
+    # one worker with the machine's threads is another run than one thread each (if the machine has more)
+    if torch.get_num_threads() > 1:
+        with pytest.raises(UserError, match="threads=1"):
+            evaluate.evaluate(ck, ["peg", "chip"], 2, tmp_path / "one", progress=False, replan=1, ensemble=0.01,
+                              sim_overrides=short, workers=1)
     with pytest.raises(UserError, match="--workers 1 with the real cell"):
         evaluate.evaluate(ck, ["peg"], 1, tmp_path / "x", make_env=lambda task: _LineEnv(), progress=False, workers=2)
     with pytest.raises(UserError, match="--workers must lie in"):
         evaluate.evaluate(ck, ["peg"], 1, tmp_path / "x", progress=False, workers=0)
     assert not (tmp_path / "x").exists()
+
+
+class _FailsOnTwo:
+    """A pool runner (common.make_pool) for the test below: job 2 fails, job 3 is a user mistake."""
+
+    def run(self, job: int) -> dict:
+        if job == 2:
+            raise ValueError("a bug in the runner")
+        if job == 3:
+            raise UserError("a user mistake")
+        return {"job": job}
+
+    def close(self) -> None:
+        pass
+
+
+@pytest.mark.slow
+def test_worker_pool_passes_records_errors_and_user_errors_back_and_stops():
+    """common.ProcessPool: records come back from spawned workers; a bug in a worker is a RuntimeError with its
+    traceback, a UserError stays one; close() stops every process."""
+    pool = common.make_pool(2, _FailsOnTwo, what="a test")
+    try:
+        for job in (0, 1):
+            pool.submit(job)
+        assert sorted(pool.get()["job"] for _ in range(2)) == [0, 1]
+        pool.submit(2)
+        with pytest.raises(RuntimeError, match="a worker of a test failed:(.|\n)*a bug in the runner"):
+            pool.get()
+        pool.submit(3)
+        with pytest.raises(UserError, match="a user mistake"):
+            pool.get()
+    finally:
+        pool.close()
+    assert all(not p.is_alive() for p in pool.procs)
 
 
 def test_hidden_thirds_bin_episodes_by_their_hidden_variable():
