@@ -302,8 +302,6 @@ class EvalConfig:
     ensemble_dims: Literal["all", "arm"] = "all"  # what ensembling averages: every action dim, or the six arm
     #   dims only, the gripper then coming from the newest chunk (an average of "closed" and "open"
     #   predictions is a half-open gripper that opens late)
-    ensemble_gripper: float | None = None  # the gripper's own ensembling weight m (None: `ensemble`'s); e.g. -0.3
-    #   lets the newest chunks decide a squeeze or an opening while the arm keeps ACT's averaging
     noise: Literal["fresh", "fixed"] = "fresh"  # a new flow-noise draw per query, or the episode's draw every time
 
     def __post_init__(self) -> None:
@@ -321,13 +319,6 @@ class EvalConfig:
         if self.ensemble_dims not in ENSEMBLE_DIMS:
             bad.append(f"ensemble_dims {self.ensemble_dims!r} must be 'all' (every action dim) or 'arm' (the gripper "
                        f"from the newest chunk)")
-        if self.ensemble_gripper is not None:
-            if not (math.isfinite(self.ensemble_gripper) and abs(self.ensemble_gripper) <= MAX_ENSEMBLE):
-                bad.append(f"ensemble_gripper {self.ensemble_gripper} must be a finite number in [-{MAX_ENSEMBLE}, "
-                           f"{MAX_ENSEMBLE}], or null for ensemble's")
-            if self.ensemble == 0 or self.ensemble_dims != "all":
-                bad.append(f"ensemble_gripper {self.ensemble_gripper} needs ensembling of every dim (ensemble != 0, "
-                           f"ensemble_dims 'all'); drop it or set ensemble")
         if self.noise not in ("fresh", "fixed"):
             bad.append(f"noise {self.noise!r} must be 'fresh' or 'fixed'")
         if bad:

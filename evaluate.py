@@ -1,11 +1,8 @@
 """Closed-loop evaluation of trained ForeTac-VLA checkpoints: what `cli.py eval` runs.
 
 - `Policy`: wraps a checkpoint for rollouts: keeps the K-frame tactile history, normalizes the
-  state, queries the model every `replan` steps and either averages every stored chunk's prediction
-  for the step (temporal ensembling, the default: `eval.replan 1`, `eval.ensemble 0.01`) or executes
-  the newest chunk in between (`eval.ensemble 0`).
-- `evaluate(...)`: closed-loop rollouts in sim.py (or the real cell, through `make_env`), N episodes
-  at a time in worker processes (`workers`, 2 on a 2-core CPU), one JSONL
+  state, queries the model every `replan` steps and executes its chunk in between.
+- `evaluate(...)`: closed-loop rollouts in sim.py (or the real cell, through `make_env`), one JSONL
   line per episode as it goes (resumable), success rates with 95 % Wilson intervals (`summarize`),
   success by third of each task's hidden-variable range (`hidden_thirds`),
   forecast MAE on the rollouts (`forecast_errors`) and on the held-out episodes
@@ -51,25 +48,21 @@ class Policy:
       of every stored chunk's prediction for t, the i-th oldest weighted exp(−m·i) (m > 0, ACT's 0.01,
       favours older predictions, m < 0 newer ones). `ensemble_dims="arm"` averages the six arm dims
       only and takes the gripper from the newest chunk, so that a decision to open or squeeze acts at
-      once instead of fading in over the chunks that predate it; `ensemble_gripper` m_g gives the gripper
-      weights of its own, exp(−m_g·i) (m_g < 0: the newest chunks decide it, the arm stays averaged).
+      once instead of fading in over the chunks that predate it.
     - `noise: fixed`: every query starts the flow from the same noise draw (the episode's), so that
       chunks differ only where the observation does; `fresh` draws new noise per query (π0).
     """
 
     def __init__(self, model: PolicyModule, normalizer: data.Normalizer, replan: int, device: torch.device, seed: int = 0,
-                 ensemble: float = 0.0, noise: str = "fresh", ensemble_dims: str = "all",
-                 ensemble_gripper: float | None = None):
+                 ensemble: float = 0.0, noise: str = "fresh", ensemble_dims: str = "all"):
         if not 1 <= replan <= model.cfg.horizon:
             raise UserError(f"replan {replan} must lie between 1 and the model's chunk horizon {model.cfg.horizon}.")
         try:  # the one check of these settings, shared with the config file's eval section
-            EvalConfig(replan=replan, ensemble=ensemble, noise=noise, ensemble_dims=ensemble_dims,
-                       ensemble_gripper=ensemble_gripper)
+            EvalConfig(replan=replan, ensemble=ensemble, noise=noise, ensemble_dims=ensemble_dims)
         except ValueError as e:
             raise UserError(f"bad rollout setting: {e}.") from None
         self.model, self.normalizer, self.replan, self.device = model.eval(), normalizer, replan, device
         self.ensemble, self.noise, self.ensemble_dims = float(ensemble), noise, ensemble_dims
-        self.ensemble_gripper = None if ensemble_gripper is None else float(ensemble_gripper)
         self.gen = torch.Generator(device=device)
         self.seed = seed
         self.reset()
@@ -80,14 +73,12 @@ class Policy:
 
     @classmethod
     def from_loaded(cls, model: PolicyModule, cfg: Config, ck: dict, device: torch.device, replan: int | None = None,
-                    ensemble: float | None = None, noise: str | None = None, ensemble_dims: str | None = None,
-                    ensemble_gripper: float | None = None) -> "Policy":
+                    ensemble: float | None = None, noise: str | None = None, ensemble_dims: str | None = None) -> "Policy":
         """From the outputs of `foretac.load_checkpoint` (model, config, raw checkpoint); None keeps cfg.eval's."""
         e = cfg.eval
         return cls(model, data.Normalizer.from_state_dict(ck["normalizer"]), e.replan if replan is None else replan, device,
                    ensemble=e.ensemble if ensemble is None else ensemble, noise=e.noise if noise is None else noise,
-                   ensemble_dims=e.ensemble_dims if ensemble_dims is None else ensemble_dims,
-                   ensemble_gripper=e.ensemble_gripper if ensemble_gripper is None else ensemble_gripper)
+                   ensemble_dims=e.ensemble_dims if ensemble_dims is None else ensemble_dims)
 
     def reset(self, seed: int | None = None) -> None:
         self.history: deque = deque(maxlen=self.model.cfg.tactile_history)
@@ -136,9 +127,6 @@ class Policy:
             action = (w[:, None] * preds).sum(0) / w.sum()
             if self.ensemble_dims == "arm":
                 action[JOINTS:] = preds[-1, JOINTS:]
-            elif self.ensemble_gripper is not None:
-                wg = np.exp(-self.ensemble_gripper * np.arange(len(preds)))  # [n]
-                action[JOINTS:] = (wg[:, None] * preds[:, JOINTS:]).sum(0) / wg.sum()
         else:
             t0, chunk = self.chunks[-1]
             action = chunk[self.t - t0]
@@ -354,7 +342,7 @@ def trained_sim_settings(ck: dict) -> dict:
 
 # What an episode line written before a run_id key existed was run with; "threads" (torch threads per
 # rollout) was not recorded before it, so such lines resume whatever this run's.
-RUN_ID_DEFAULTS = {"ensemble_dims": "all", "ensemble_gripper": None, "workers": 1, "threads": None}
+RUN_ID_DEFAULTS = {"ensemble_dims": "all", "workers": 1, "threads": None}
 
 
 class _EpisodeRunner:
@@ -418,7 +406,7 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
              seed: int | None = None, record_dir: str | Path | None = None, device: str = "auto",
              replan: int | None = None, make_env: Callable | None = None, progress: bool = True,
              ensemble: float | None = None, noise: str | None = None, sim_overrides: dict | None = None,
-             ensemble_dims: str | None = None, workers: int | None = None, ensemble_gripper: float | None = None) -> dict:
+             ensemble_dims: str | None = None, workers: int | None = None) -> dict:
     """Closed-loop success of a checkpoint on `tasks` × `trials`; results appended as they come.
 
     The simulator is set up as it was for the training data (the checkpoint's `sim_config`), with
@@ -460,7 +448,7 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
                         + (", into another --out." if adopted else "."))
     threads = max(1, torch.get_num_threads() // workers)  # torch threads of each rollout
     model, cfg, ck = foretac.load_checkpoint(ckpt, dev)
-    policy = Policy.from_loaded(model, cfg, ck, dev, replan, ensemble, noise, ensemble_dims, ensemble_gripper)
+    policy = Policy.from_loaded(model, cfg, ck, dev, replan, ensemble, noise, ensemble_dims)
     base = cfg.eval.seed if seed is None else seed
     seeds = {task: [eval_seed(base, TASKS.index(task) if task in TASKS else ti, k) for k in range(trials)]
              for ti, task in enumerate(tasks)}
@@ -472,8 +460,7 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
     if sim_settings:
         sim.config_from(sim_settings)  # a bad field fails here, before any folder is made
     run_id = {"ckpt": str(ckpt), "ckpt_step": int(ck["step"]), "condition": condition, "replan": policy.replan,
-              "ensemble": policy.ensemble, "ensemble_dims": policy.ensemble_dims,
-              "ensemble_gripper": policy.ensemble_gripper, "noise": policy.noise,
+              "ensemble": policy.ensemble, "ensemble_dims": policy.ensemble_dims, "noise": policy.noise,
               "sim": sim_overrides or None, "workers": workers, "threads": threads}
     done = {}
     for r in lines:
@@ -488,7 +475,7 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
     output_dir(out, "evaluation results")
     todo = [(task, s) for task in tasks for s in seeds[task] if (task, s) not in done]
     settings = {"replan": policy.replan, "ensemble": policy.ensemble, "noise": policy.noise,
-                "ensemble_dims": policy.ensemble_dims, "ensemble_gripper": policy.ensemble_gripper}
+                "ensemble_dims": policy.ensemble_dims}
     bar = tqdm(total=len(tasks) * trials, initial=len(tasks) * trials - len(todo), desc=f"eval {cfg.model.variant}",
                unit="ep", disable=not progress)
     new, ok = [], sum(done[k]["success"] for task in tasks for k in ((task, s) for s in seeds[task]) if k in done)

@@ -509,8 +509,7 @@ def test_policy_and_evaluate_resume(dataset, tmp_path):
     # other settings into the same folder would mix two runs in one table: refused, naming the setting
     for kw, key in (({"replan": 4}, "replan=5"), ({"replan": 5, "ensemble": 0.01}, "ensemble=0.0"),
                     ({"replan": 5, "noise": "fixed"}, "noise='fresh'"),
-                    ({"replan": 5, "ensemble_dims": "arm"}, "ensemble_dims='all'"),
-                    ({"replan": 1, "ensemble": 0.01, "ensemble_gripper": -0.3}, "replan=5")):
+                    ({"replan": 5, "ensemble_dims": "arm"}, "ensemble_dims='all'")):
         with pytest.raises(UserError, match=key):
             evaluate.evaluate(ck, ["peg", "chip"], 2, out, make_env=lambda task: 1 / 0, progress=False, **kw)
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 4
@@ -804,22 +803,6 @@ def test_ensembling_the_arm_only_takes_the_gripper_from_the_newest_chunk():
                                  ensemble_dims=dims)
         a = [policy.act(_obs()) for _ in range(3)][2]
         assert a[:6] == pytest.approx([mean] * 6, abs=1e-6) and a[6] == pytest.approx(grip, abs=1e-6)
-
-
-def test_the_gripper_can_have_ensembling_weights_of_its_own():
-    """At t = 2 (replan 1) three chunks predict 2, 101 and 200 in every dim: with ensemble_gripper -1 the
-    gripper gets weights 1, e, e² (newest the most), the arm keeps ACT's exp(-0.01 i)."""
-    w, wg = np.exp(-0.01 * np.arange(3)), np.exp(np.arange(3.0))
-    policy = evaluate.Policy(ChunkModel(6), _identity_normalizer(), 1, torch.device("cpu"), ensemble=0.01,
-                             ensemble_gripper=-1.0)
-    a = [policy.act(_obs()) for _ in range(3)][2]
-    assert a[:6] == pytest.approx([(np.array([2, 101, 200]) * w).sum() / w.sum()] * 6, abs=1e-6)
-    assert a[6] == pytest.approx((np.array([2, 101, 200]) * wg).sum() / wg.sum(), abs=1e-6)
-    for kw in ({"ensemble": 0.0, "ensemble_gripper": -1.0}, {"ensemble": 0.01, "ensemble_dims": "arm",
-                                                               "ensemble_gripper": -1.0},
-               {"ensemble": 0.01, "ensemble_gripper": float("inf")}):
-        with pytest.raises(UserError, match="ensemble_gripper"):
-            evaluate.Policy(ChunkModel(6), _identity_normalizer(), 1, torch.device("cpu"), **kw)
 
 
 def test_gif_shows_large_views_pads_forecasts_and_the_outcome_at_the_end(tmp_path):
