@@ -340,9 +340,10 @@ def trained_sim_settings(ck: dict) -> dict:
     return json.loads(raw) if raw not in (None, "null") else {}
 
 
-# What an episode line written before a run_id key existed was run with; "threads" (torch threads per
-# rollout) was not recorded before it, so such lines resume whatever this run's.
-RUN_ID_DEFAULTS = {"ensemble_dims": "all", "workers": 1, "threads": None}
+# What an episode line written before a run_id key existed was run with; the torch threads per rollout
+# were not recorded before, so lines without them resume whatever this run's.
+RUN_ID_DEFAULTS = {"ensemble_dims": "all", "workers": 1}
+RUN_ID_UNRECORDED = ("threads",)
 
 
 class _EpisodeRunner:
@@ -464,21 +465,20 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
               "sim": sim_overrides or None, "workers": workers, "threads": threads}
     done = {}
     for r in lines:
-        differs = [k for k, v in run_id.items()
-                   if r.get(k, RUN_ID_DEFAULTS.get(k)) != v and not (k not in r and RUN_ID_DEFAULTS.get(k, v) is None)]
+        recorded = {k: r.get(k, RUN_ID_DEFAULTS.get(k)) for k in run_id if k in r or k not in RUN_ID_UNRECORDED}
+        differs = [k for k, v in recorded.items() if v != run_id[k]]
         if differs:
             k = differs[0]
             why = " torch threads per rollout, from --workers and this machine's cores," if k == "threads" else ""
-            raise UserError(f"'{log}' holds episodes run with {k}={r.get(k, RUN_ID_DEFAULTS.get(k))!r} (this run's"
+            raise UserError(f"'{log}' holds episodes run with {k}={recorded[k]!r} (this run's"
                             f"{why}: {run_id[k]!r}); pass another --out, or the same settings to resume.")
         done[(r["task"], r["seed"])] = r
     output_dir(out, "evaluation results")
     todo = [(task, s) for task in tasks for s in seeds[task] if (task, s) not in done]
-    settings = {"replan": policy.replan, "ensemble": policy.ensemble, "noise": policy.noise,
-                "ensemble_dims": policy.ensemble_dims}
+    settings = {k: run_id[k] for k in ("replan", "ensemble", "noise", "ensemble_dims")}  # the workers' Policy
     bar = tqdm(total=len(tasks) * trials, initial=len(tasks) * trials - len(todo), desc=f"eval {cfg.model.variant}",
                unit="ep", disable=not progress)
-    new, ok = [], sum(done[k]["success"] for task in tasks for k in ((task, s) for s in seeds[task]) if k in done)
+    new, ok = [], sum(done[(t, s)]["success"] for t in tasks for s in seeds[t] if (t, s) in done)
     pool = None  # started at the first episode to run: a finished evaluation starts nothing
     try:
         pending = list(reversed(todo))
