@@ -302,9 +302,10 @@ class EvalConfig:
     ensemble_dims: Literal["all", "arm"] = "all"  # what ensembling averages: every action dim, or the six arm
     #   dims only, the gripper then coming from the newest chunk (an average of "closed" and "open"
     #   predictions is a half-open gripper that opens late)
-    ensemble_window: int = 0  # ensembling averages the newest `ensemble_window` chunks only (0: every chunk that
-    #   still predicts the step, up to the horizon's H): a change of plan then takes over within that many
-    #   queries instead of being averaged with up to H − 1 older predictions of the old one
+    arm_window: int = 0  # ensembling averages the six arm dims over the newest `arm_window` chunks only (0: every
+    #   chunk that still predicts the step, up to H), the gripper over every chunk (or the newest, by
+    #   ensemble_dims): a new plan of the arm (a lift after a grasp) then takes over within that many
+    #   queries instead of being averaged with up to H − 1 older predictions that hold it where it was
     noise: Literal["fresh", "fixed"] = "fresh"  # a new flow-noise draw per query, or the episode's draw every time
 
     def __post_init__(self) -> None:
@@ -322,8 +323,8 @@ class EvalConfig:
         if self.ensemble_dims not in ENSEMBLE_DIMS:
             bad.append(f"ensemble_dims {self.ensemble_dims!r} must be 'all' (every action dim) or 'arm' (the gripper "
                        f"from the newest chunk)")
-        if isinstance(self.ensemble_window, bool) or not isinstance(self.ensemble_window, int) or self.ensemble_window < 0:
-            bad.append(f"ensemble_window {self.ensemble_window!r} must be a whole number of chunks, at least 0 (0 "
+        if isinstance(self.arm_window, bool) or not isinstance(self.arm_window, int) or self.arm_window < 0:
+            bad.append(f"arm_window {self.arm_window!r} must be a whole number of chunks, at least 0 (0 "
                        f"averages every chunk that predicts the step)")
         if self.noise not in ("fresh", "fixed"):
             bad.append(f"noise {self.noise!r} must be 'fresh' or 'fixed'")

@@ -48,24 +48,25 @@ class Policy:
       of every stored chunk's prediction for t, the i-th oldest weighted exp(−m·i) (m > 0, ACT's 0.01,
       favours older predictions, m < 0 newer ones). `ensemble_dims="arm"` averages the six arm dims
       only and takes the gripper from the newest chunk, so that a decision to open or squeeze acts at
-      once instead of fading in over the chunks that predate it. `ensemble_window` W > 0 averages the
-      newest W chunks only, so that a new plan (a lift after a grasp) wins within W queries.
+      once instead of fading in over the chunks that predate it. `arm_window` W > 0 averages the arm
+      dims over the newest W chunks only, so that a new plan of the arm (a lift after a grasp) wins
+      within W queries, while the gripper stays averaged over every chunk.
     - `noise: fixed`: every query starts the flow from the same noise draw (the episode's), so that
       chunks differ only where the observation does; `fresh` draws new noise per query (π0).
     """
 
     def __init__(self, model: PolicyModule, normalizer: data.Normalizer, replan: int, device: torch.device, seed: int = 0,
-                 ensemble: float = 0.0, noise: str = "fresh", ensemble_dims: str = "all", ensemble_window: int = 0):
+                 ensemble: float = 0.0, noise: str = "fresh", ensemble_dims: str = "all", arm_window: int = 0):
         if not 1 <= replan <= model.cfg.horizon:
             raise UserError(f"replan {replan} must lie between 1 and the model's chunk horizon {model.cfg.horizon}.")
         try:  # the one check of these settings, shared with the config file's eval section
             EvalConfig(replan=replan, ensemble=ensemble, noise=noise, ensemble_dims=ensemble_dims,
-                       ensemble_window=ensemble_window)
+                       arm_window=arm_window)
         except ValueError as e:
             raise UserError(f"bad rollout setting: {e}.") from None
         self.model, self.normalizer, self.replan, self.device = model.eval(), normalizer, replan, device
         self.ensemble, self.noise, self.ensemble_dims = float(ensemble), noise, ensemble_dims
-        self.ensemble_window = ensemble_window
+        self.arm_window = arm_window
         self.gen = torch.Generator(device=device)
         self.seed = seed
         self.reset()
@@ -77,13 +78,13 @@ class Policy:
     @classmethod
     def from_loaded(cls, model: PolicyModule, cfg: Config, ck: dict, device: torch.device, replan: int | None = None,
                     ensemble: float | None = None, noise: str | None = None, ensemble_dims: str | None = None,
-                    ensemble_window: int | None = None) -> "Policy":
+                    arm_window: int | None = None) -> "Policy":
         """From the outputs of `foretac.load_checkpoint` (model, config, raw checkpoint); None keeps cfg.eval's."""
         e = cfg.eval
         return cls(model, data.Normalizer.from_state_dict(ck["normalizer"]), e.replan if replan is None else replan, device,
                    ensemble=e.ensemble if ensemble is None else ensemble, noise=e.noise if noise is None else noise,
                    ensemble_dims=e.ensemble_dims if ensemble_dims is None else ensemble_dims,
-                   ensemble_window=e.ensemble_window if ensemble_window is None else ensemble_window)
+                   arm_window=e.arm_window if arm_window is None else arm_window)
 
     def reset(self, seed: int | None = None) -> None:
         self.history: deque = deque(maxlen=self.model.cfg.tactile_history)
@@ -127,10 +128,12 @@ class Policy:
         while self.t - self.chunks[0][0] >= len(self.chunks[0][1]):  # chunks that end before t
             self.chunks.popleft()
         if self.ensemble:
-            live = list(self.chunks)[-self.ensemble_window:] if self.ensemble_window else self.chunks
-            preds = np.stack([c[self.t - t0] for t0, c in live])  # [n, A], oldest first
+            preds = np.stack([c[self.t - t0] for t0, c in self.chunks])  # [n, A], oldest first
             w = np.exp(-self.ensemble * np.arange(len(preds)))  # [n]
             action = (w[:, None] * preds).sum(0) / w.sum()
+            if self.arm_window:  # the arm from the newest W chunks, weighted as if they were all there were
+                arm, wa = preds[-self.arm_window:, :JOINTS], w[:min(self.arm_window, len(preds))]
+                action[:JOINTS] = (wa[:, None] * arm).sum(0) / wa.sum()
             if self.ensemble_dims == "arm":
                 action[JOINTS:] = preds[-1, JOINTS:]
         else:
@@ -348,7 +351,7 @@ def trained_sim_settings(ck: dict) -> dict:
 
 # What an episode line written before a run_id key existed was run with; the torch threads per rollout
 # were not recorded before, so lines without them resume whatever this run's.
-RUN_ID_DEFAULTS = {"ensemble_dims": "all", "ensemble_window": 0, "workers": 1}
+RUN_ID_DEFAULTS = {"ensemble_dims": "all", "arm_window": 0, "workers": 1}
 RUN_ID_UNRECORDED = ("threads",)
 
 
@@ -413,7 +416,7 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
              seed: int | None = None, record_dir: str | Path | None = None, device: str = "auto",
              replan: int | None = None, make_env: Callable | None = None, progress: bool = True,
              ensemble: float | None = None, noise: str | None = None, sim_overrides: dict | None = None,
-             ensemble_dims: str | None = None, workers: int | None = None, ensemble_window: int | None = None) -> dict:
+             ensemble_dims: str | None = None, workers: int | None = None, arm_window: int | None = None) -> dict:
     """Closed-loop success of a checkpoint on `tasks` × `trials`; results appended as they come.
 
     The simulator is set up as it was for the training data (the checkpoint's `sim_config`), with
@@ -455,7 +458,7 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
                         + (", into another --out." if adopted else "."))
     threads = max(1, torch.get_num_threads() // workers)  # torch threads of each rollout
     model, cfg, ck = foretac.load_checkpoint(ckpt, dev)
-    policy = Policy.from_loaded(model, cfg, ck, dev, replan, ensemble, noise, ensemble_dims, ensemble_window)
+    policy = Policy.from_loaded(model, cfg, ck, dev, replan, ensemble, noise, ensemble_dims, arm_window)
     base = cfg.eval.seed if seed is None else seed
     seeds = {task: [eval_seed(base, TASKS.index(task) if task in TASKS else ti, k) for k in range(trials)]
              for ti, task in enumerate(tasks)}
@@ -468,7 +471,7 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
         sim.config_from(sim_settings)  # a bad field fails here, before any folder is made
     run_id = {"ckpt": str(ckpt), "ckpt_step": int(ck["step"]), "condition": condition, "replan": policy.replan,
               "ensemble": policy.ensemble, "ensemble_dims": policy.ensemble_dims,
-              "ensemble_window": policy.ensemble_window, "noise": policy.noise,
+              "arm_window": policy.arm_window, "noise": policy.noise,
               "sim": sim_overrides or None, "workers": workers, "threads": threads}
     done = {}
     for r in lines:
@@ -482,7 +485,7 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
         done[(r["task"], r["seed"])] = r
     output_dir(out, "evaluation results")
     todo = [(task, s) for task in tasks for s in seeds[task] if (task, s) not in done]
-    settings = {k: run_id[k] for k in ("replan", "ensemble", "noise", "ensemble_dims", "ensemble_window")}  # the workers' Policy
+    settings = {k: run_id[k] for k in ("replan", "ensemble", "noise", "ensemble_dims", "arm_window")}  # the workers' Policy
     bar = tqdm(total=len(tasks) * trials, initial=len(tasks) * trials - len(todo), desc=f"eval {cfg.model.variant}",
                unit="ep", disable=not progress)
     new, ok = [], sum(done[(t, s)]["success"] for t in tasks for s in seeds[t] if (t, s) in done)

@@ -510,16 +510,16 @@ def test_policy_and_evaluate_resume(dataset, tmp_path):
     for kw, key in (({"replan": 4}, "replan=5"), ({"replan": 5, "ensemble": 0.01}, "ensemble=0.0"),
                     ({"replan": 5, "noise": "fixed"}, "noise='fresh'"),
                     ({"replan": 5, "ensemble_dims": "arm"}, "ensemble_dims='all'"),
-                    ({"replan": 5, "ensemble_window": 3}, "ensemble_window=0")):
+                    ({"replan": 5, "arm_window": 3}, "arm_window=0")):
         with pytest.raises(UserError, match=key):
             evaluate.evaluate(ck, ["peg", "chip"], 2, out, make_env=lambda task: 1 / 0, progress=False, **kw)
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 4
-    # lines written before `ensemble_dims`, `ensemble_window`, `workers` and `threads` existed resume as run
+    # lines written before `ensemble_dims`, `arm_window`, `workers` and `threads` existed resume as run
     # with their defaults
     lines = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
     assert all(r["workers"] == 1 and r["threads"] == torch.get_num_threads() for r in lines)
     (out / "episodes.jsonl").write_text("".join(json.dumps({k: v for k, v in r.items()
-                                                            if k not in ("ensemble_dims", "ensemble_window",
+                                                            if k not in ("ensemble_dims", "arm_window",
                                                                          "workers", "threads")})
                                                 + "\n" for r in lines))
     res3 = evaluate.evaluate(ck, ["peg", "chip"], 2, out, make_env=lambda task: 1 / 0, progress=False, replan=5)
@@ -796,21 +796,22 @@ def test_temporal_ensembling_by_hand_with_acts_weights():
     assert got[2] == pytest.approx((2 * w[0] + 101 * w[1] + 200 * w[2]) / sum(w), abs=1e-6)
 
 
-def test_an_ensemble_window_averages_the_newest_chunks_only():
-    """At t = 4 (replan 1, horizon 6) five chunks predict 4, 103, 202, 301 and 400 for it: a window of 2
-    averages 301 and 400 with weights 1, e^-0.01 (oldest first); a window of 1 is the newest chunk; a
-    window wider than the chunks alive, or 0, averages all five."""
+def test_an_arm_window_averages_the_arm_over_the_newest_chunks_and_the_gripper_over_all():
+    """At t = 4 (replan 1, horizon 6) five chunks predict 4, 103, 202, 301 and 400 for it in every dim: a
+    window of 2 gives the arm the mean of 301 and 400 with weights 1, e^-0.01 (oldest first) and the
+    gripper the mean of all five; a window of 1 gives the arm the newest chunk's 400; a window wider than
+    the chunks alive, or 0, averages all five everywhere."""
     every = np.array([4.0, 103, 202, 301, 400])
 
     def mean(p: np.ndarray) -> float:
         w = np.exp(-0.01 * np.arange(len(p)))
         return float((w * p).sum() / w.sum())
 
-    for window, want in ((2, mean(every[-2:])), (1, 400.0), (9, mean(every)), (0, mean(every))):
+    for window, arm in ((2, mean(every[-2:])), (1, 400.0), (9, mean(every)), (0, mean(every))):
         policy = evaluate.Policy(ChunkModel(6), _identity_normalizer(), 1, torch.device("cpu"), ensemble=0.01,
-                                 ensemble_window=window)
+                                 arm_window=window)
         a = [policy.act(_obs()) for _ in range(5)][4]
-        assert a == pytest.approx([want] * 7, abs=1e-6), window
+        assert a[:6] == pytest.approx([arm] * 6, abs=1e-6) and a[6] == pytest.approx(mean(every), abs=1e-6), window
 
 
 def test_ensembling_the_arm_only_takes_the_gripper_from_the_newest_chunk():
@@ -882,8 +883,8 @@ def test_policy_refuses_bad_settings():
     model = ChunkModel(6)
     for kw, match in (({"replan": 0}, "replan 0"), ({"replan": 7}, "replan 7"), ({"ensemble": -11.0}, "ensemble"),
                       ({"ensemble": float("nan")}, "ensemble"), ({"noise": "sometimes"}, "noise"),
-                      ({"ensemble_dims": "grip"}, "ensemble_dims"), ({"ensemble_window": -1}, "ensemble_window"),
-                      ({"ensemble_window": 2.5}, "ensemble_window")):
+                      ({"ensemble_dims": "grip"}, "ensemble_dims"), ({"arm_window": -1}, "arm_window"),
+                      ({"arm_window": 2.5}, "arm_window")):
         args = {"replan": 1} | kw
         with pytest.raises(UserError, match=match):
             evaluate.Policy(model, _identity_normalizer(), args.pop("replan"), torch.device("cpu"), **args)
