@@ -108,9 +108,6 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--arm-window", type=int, default=None, metavar="W",
                    help="ensemble the arm's dims over the newest W chunks only, the gripper over all (0: every "
                         "chunk that predicts the step; default: eval.arm_window)")
-    p.add_argument("--commit-mm", type=float, default=None, metavar="D",
-                   help="drop the older chunks when the newest one's TCP half a horizon ahead lies more than D mm "
-                        "from their average (0: never; default: eval.commit_mm)")
     p.add_argument("--noise", choices=("fresh", "fixed"), default=None,
                    help="a new flow-noise draw per query, or the same draw all episode (default: eval.noise)")
     p.add_argument("--record", default=None, metavar="DIR", help="write one GIF per episode here")
@@ -265,7 +262,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     res = evaluate.evaluate(args.ckpt, tasks, args.trials, out, condition=args.condition,
                             seed=args.seed, record_dir=args.record, device=args.device, replan=args.replan,
                             ensemble=args.ensemble, noise=args.noise, ensemble_dims=args.ensemble_dims,
-                            arm_window=args.arm_window, commit_mm=args.commit_mm, make_env=make_env, progress=not args.no_progress, workers=args.workers)
+                            arm_window=args.arm_window, make_env=make_env, progress=not args.no_progress, workers=args.workers)
     print(evaluate.results_table([res]))
     print(f"results: {out}/results.json, episodes: {out}/episodes.jsonl")
     return 0

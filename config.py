@@ -306,9 +306,6 @@ class EvalConfig:
     #   chunk that still predicts the step, up to H), the gripper over every chunk (or the newest, by
     #   ensemble_dims): a new plan of the arm (a lift after a grasp) then takes over within that many
     #   queries instead of being averaged with up to H − 1 older predictions that hold it where it was
-    commit_mm: float = 0.0  # with ensembling: when the newest chunk's TCP half its horizon ahead lies more than
-    #   this many mm from the older chunks' average for that step, the older chunks are dropped, so the
-    #   arm commits to the new plan (a lift) at once; 0 never drops them
     noise: Literal["fresh", "fixed"] = "fresh"  # a new flow-noise draw per query, or the episode's draw every time
 
     def __post_init__(self) -> None:
@@ -329,9 +326,6 @@ class EvalConfig:
         if isinstance(self.arm_window, bool) or not isinstance(self.arm_window, int) or self.arm_window < 0:
             bad.append(f"arm_window {self.arm_window!r} must be a whole number of chunks, at least 0 (0 "
                        f"averages every chunk that predicts the step)")
-        if not (math.isfinite(self.commit_mm) and self.commit_mm >= 0):
-            bad.append(f"commit_mm {self.commit_mm} must be a finite distance in mm, at least 0 (0 never drops "
-                       f"older chunks)")
         if self.noise not in ("fresh", "fixed"):
             bad.append(f"noise {self.noise!r} must be 'fresh' or 'fixed'")
         if bad:

@@ -27,7 +27,6 @@ from tqdm import tqdm
 
 import data
 import foretac
-import kinematics
 import sim
 from common import (JOINTS, TASKS, UserError, append_jsonl, atomic_path, atomic_write_text, format_table, make_pool,
                     output_dir, tally, usable_cores)
@@ -51,26 +50,23 @@ class Policy:
       only and takes the gripper from the newest chunk, so that a decision to open or squeeze acts at
       once instead of fading in over the chunks that predate it. `arm_window` W > 0 averages the arm
       dims over the newest W chunks only, so that a new plan of the arm (a lift after a grasp) wins
-      within W queries, while the gripper stays averaged over every chunk. `commit_mm` d > 0 drops the
-      older chunks when the newest one's TCP, half its horizon ahead, lies more than d mm from their
-      average for that step: a change of plan acts at once, small disagreements stay averaged.
+      within W queries, while the gripper stays averaged over every chunk.
     - `noise: fixed`: every query starts the flow from the same noise draw (the episode's), so that
       chunks differ only where the observation does; `fresh` draws new noise per query (π0).
     """
 
     def __init__(self, model: PolicyModule, normalizer: data.Normalizer, replan: int, device: torch.device, seed: int = 0,
-                 ensemble: float = 0.0, noise: str = "fresh", ensemble_dims: str = "all", arm_window: int = 0,
-                 commit_mm: float = 0.0):
+                 ensemble: float = 0.0, noise: str = "fresh", ensemble_dims: str = "all", arm_window: int = 0):
         if not 1 <= replan <= model.cfg.horizon:
             raise UserError(f"replan {replan} must lie between 1 and the model's chunk horizon {model.cfg.horizon}.")
         try:  # the one check of these settings, shared with the config file's eval section
             EvalConfig(replan=replan, ensemble=ensemble, noise=noise, ensemble_dims=ensemble_dims,
-                       arm_window=arm_window, commit_mm=commit_mm)
+                       arm_window=arm_window)
         except ValueError as e:
             raise UserError(f"bad rollout setting: {e}.") from None
         self.model, self.normalizer, self.replan, self.device = model.eval(), normalizer, replan, device
         self.ensemble, self.noise, self.ensemble_dims = float(ensemble), noise, ensemble_dims
-        self.arm_window, self.commit_mm = arm_window, float(commit_mm)
+        self.arm_window = arm_window
         self.gen = torch.Generator(device=device)
         self.seed = seed
         self.reset()
@@ -82,21 +78,19 @@ class Policy:
     @classmethod
     def from_loaded(cls, model: PolicyModule, cfg: Config, ck: dict, device: torch.device, replan: int | None = None,
                     ensemble: float | None = None, noise: str | None = None, ensemble_dims: str | None = None,
-                    arm_window: int | None = None, commit_mm: float | None = None) -> "Policy":
+                    arm_window: int | None = None) -> "Policy":
         """From the outputs of `foretac.load_checkpoint` (model, config, raw checkpoint); None keeps cfg.eval's."""
         e = cfg.eval
         return cls(model, data.Normalizer.from_state_dict(ck["normalizer"]), e.replan if replan is None else replan, device,
                    ensemble=e.ensemble if ensemble is None else ensemble, noise=e.noise if noise is None else noise,
                    ensemble_dims=e.ensemble_dims if ensemble_dims is None else ensemble_dims,
-                   arm_window=e.arm_window if arm_window is None else arm_window,
-                   commit_mm=e.commit_mm if commit_mm is None else commit_mm)
+                   arm_window=e.arm_window if arm_window is None else arm_window)
 
     def reset(self, seed: int | None = None) -> None:
         self.history: deque = deque(maxlen=self.model.cfg.tactile_history)
         self.chunks: deque = deque()  # (step of the query, joint-target chunk [H or replan, A]), oldest first
         self.forecasts: list[tuple[int, np.ndarray]] = []  # (step, T̂ [O, F, 7, 4])
         self.t = 0
-        self.commits = 0  # times the older chunks were dropped for the newest (`commit_mm`)
         self.episode_seed = self.seed if seed is None else seed
         self.gen.manual_seed(self.episode_seed)
 
@@ -117,19 +111,6 @@ class Policy:
              "tactile": torch.from_numpy(np.stack(self.history))[None]}  # [1, K, F, 7, 4]
         return to_device(b, self.device)
 
-    def _plan_changed(self) -> bool:
-        """Whether the newest chunk's TCP position at step k = t + H/2 lies more than `commit_mm` from the
-        one of the older chunks' weighted mean joint targets for k (the older chunks that reach k)."""
-        t, new = self.chunks[-1]
-        k = t + len(new) // 2
-        old = [c[k - t0, :JOINTS] for t0, c in list(self.chunks)[:-1] if k - t0 < len(c)]  # [n] × [6]
-        if not old:
-            return False
-        w = np.exp(-self.ensemble * np.arange(len(old)))  # [n], oldest first
-        mean = (w[:, None] * np.stack(old)).sum(0) / w.sum()  # [6]
-        p = kinematics.tcp_pose(np.stack([new[k - t, :JOINTS], mean]))[0]  # [2, 3] m
-        return bool(1000 * np.linalg.norm(p[0] - p[1]) > self.commit_mm)
-
     def act(self, obs: dict) -> np.ndarray:
         self._remember(obs)  # every step, so that the history has no gaps between queries
         if self.t % self.replan == 0:
@@ -144,9 +125,6 @@ class Policy:
             chunk = data.chunk_from_model(chunk, np.asarray(obs["state"], np.float64), c.delta_dims, c.action_frame,
                                           steps=None if self.ensemble else self.replan, gripper_ref=c.gripper_ref)
             self.chunks.append((self.t, chunk))
-            if self.ensemble and self.commit_mm and self._plan_changed():
-                self.chunks = deque([self.chunks[-1]])
-                self.commits += 1
         while self.t - self.chunks[0][0] >= len(self.chunks[0][1]):  # chunks that end before t
             self.chunks.popleft()
         if self.ensemble:
@@ -373,7 +351,7 @@ def trained_sim_settings(ck: dict) -> dict:
 
 # What an episode line written before a run_id key existed was run with; the torch threads per rollout
 # were not recorded before, so lines without them resume whatever this run's.
-RUN_ID_DEFAULTS = {"ensemble_dims": "all", "arm_window": 0, "commit_mm": 0.0, "workers": 1}
+RUN_ID_DEFAULTS = {"ensemble_dims": "all", "arm_window": 0, "workers": 1}
 RUN_ID_UNRECORDED = ("threads",)
 
 
@@ -411,7 +389,6 @@ class _EpisodeRunner:
                "variant": m.variant, "task": task, "seed": s,
                "success": r["success"], "steps": r["steps"], "wall_s": round(time.perf_counter() - t0, 2),
                "forecast_mae": e.mean(0).tolist() if len(e) else None, "forecast_n": int(len(e)),
-               "commits": policy.commits,
                "info": {k: v for k, v in r["info"].items() if isinstance(v, (bool, int, float, str))}}
         if r["hidden"] is not None:
             rec["hidden"] = r["hidden"]
@@ -439,8 +416,7 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
              seed: int | None = None, record_dir: str | Path | None = None, device: str = "auto",
              replan: int | None = None, make_env: Callable | None = None, progress: bool = True,
              ensemble: float | None = None, noise: str | None = None, sim_overrides: dict | None = None,
-             ensemble_dims: str | None = None, workers: int | None = None, arm_window: int | None = None,
-             commit_mm: float | None = None) -> dict:
+             ensemble_dims: str | None = None, workers: int | None = None, arm_window: int | None = None) -> dict:
     """Closed-loop success of a checkpoint on `tasks` × `trials`; results appended as they come.
 
     The simulator is set up as it was for the training data (the checkpoint's `sim_config`), with
@@ -482,8 +458,7 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
                         + (", into another --out." if adopted else "."))
     threads = max(1, torch.get_num_threads() // workers)  # torch threads of each rollout
     model, cfg, ck = foretac.load_checkpoint(ckpt, dev)
-    policy = Policy.from_loaded(model, cfg, ck, dev, replan, ensemble, noise, ensemble_dims, arm_window,
-                                commit_mm)
+    policy = Policy.from_loaded(model, cfg, ck, dev, replan, ensemble, noise, ensemble_dims, arm_window)
     base = cfg.eval.seed if seed is None else seed
     seeds = {task: [eval_seed(base, TASKS.index(task) if task in TASKS else ti, k) for k in range(trials)]
              for ti, task in enumerate(tasks)}
@@ -496,7 +471,7 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
         sim.config_from(sim_settings)  # a bad field fails here, before any folder is made
     run_id = {"ckpt": str(ckpt), "ckpt_step": int(ck["step"]), "condition": condition, "replan": policy.replan,
               "ensemble": policy.ensemble, "ensemble_dims": policy.ensemble_dims,
-              "arm_window": policy.arm_window, "commit_mm": policy.commit_mm, "noise": policy.noise,
+              "arm_window": policy.arm_window, "noise": policy.noise,
               "sim": sim_overrides or None, "workers": workers, "threads": threads}
     done = {}
     for r in lines:
@@ -510,8 +485,7 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
         done[(r["task"], r["seed"])] = r
     output_dir(out, "evaluation results")
     todo = [(task, s) for task in tasks for s in seeds[task] if (task, s) not in done]
-    settings = {k: run_id[k] for k in ("replan", "ensemble", "noise", "ensemble_dims", "arm_window",
-                                             "commit_mm")}  # the workers' Policy
+    settings = {k: run_id[k] for k in ("replan", "ensemble", "noise", "ensemble_dims", "arm_window")}  # the workers' Policy
     bar = tqdm(total=len(tasks) * trials, initial=len(tasks) * trials - len(todo), desc=f"eval {cfg.model.variant}",
                unit="ep", disable=not progress)
     new, ok = [], sum(done[(t, s)]["success"] for t in tasks for s in seeds[t] if (t, s) in done)

@@ -510,8 +510,7 @@ def test_policy_and_evaluate_resume(dataset, tmp_path):
     for kw, key in (({"replan": 4}, "replan=5"), ({"replan": 5, "ensemble": 0.01}, "ensemble=0.0"),
                     ({"replan": 5, "noise": "fixed"}, "noise='fresh'"),
                     ({"replan": 5, "ensemble_dims": "arm"}, "ensemble_dims='all'"),
-                    ({"replan": 5, "arm_window": 3}, "arm_window=0"),
-                    ({"replan": 5, "commit_mm": 5.0}, "commit_mm=0.0")):
+                    ({"replan": 5, "arm_window": 3}, "arm_window=0")):
         with pytest.raises(UserError, match=key):
             evaluate.evaluate(ck, ["peg", "chip"], 2, out, make_env=lambda task: 1 / 0, progress=False, **kw)
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 4
@@ -520,7 +519,7 @@ def test_policy_and_evaluate_resume(dataset, tmp_path):
     lines = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
     assert all(r["workers"] == 1 and r["threads"] == torch.get_num_threads() for r in lines)
     (out / "episodes.jsonl").write_text("".join(json.dumps({k: v for k, v in r.items()
-                                                            if k not in ("ensemble_dims", "arm_window", "commit_mm",
+                                                            if k not in ("ensemble_dims", "arm_window",
                                                                          "workers", "threads")})
                                                 + "\n" for r in lines))
     res3 = evaluate.evaluate(ck, ["peg", "chip"], 2, out, make_env=lambda task: 1 / 0, progress=False, replan=5)
@@ -815,41 +814,6 @@ def test_an_arm_window_averages_the_arm_over_the_newest_chunks_and_the_gripper_o
         assert a[:6] == pytest.approx([arm] * 6, abs=1e-6) and a[6] == pytest.approx(mean(every), abs=1e-6), window
 
 
-class PlanModel(ChunkModel):
-    """Query q returns a chunk that holds the joints `plans[q]` (gripper 0.5) over the whole horizon."""
-
-    def __init__(self, plans: list[np.ndarray], horizon: int = 6):
-        super().__init__(horizon)
-        self.plans = plans
-
-    def sample_with_forecast(self, batch, generator=None):
-        q = np.append(self.plans[min(self.queries, len(self.plans) - 1)], 0.5)
-        self.queries += 1
-        return torch.tensor(np.tile(q, (self.cfg.horizon, 1)), dtype=torch.float32)[None], None
-
-
-def test_commit_drops_the_older_chunks_when_the_plan_moves_the_tcp_and_not_before():
-    """Three queries hold pose j0, then one holds j1, 0.05 rad of the shoulder away (centimetres at the
-    TCP): with commit_mm 5 the fourth step executes j1 itself and counts one commit; without it, the
-    mean of three j0 and one j1 predictions. A new plan 0.001 rad away (under a millimetre) is averaged."""
-    from kinematics import tcp_pose
-
-    j0 = np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])
-    for step, commit, want_commits in ((0.05, 5.0, 1), (0.05, 0.0, 0), (0.001, 5.0, 0)):
-        j1 = j0 + np.array([0, step, 0, 0, 0, 0])
-        moved_mm = 1000 * np.linalg.norm(tcp_pose(j1)[0] - tcp_pose(j0)[0])
-        assert (moved_mm > 5.0) == (step == 0.05)
-        policy = evaluate.Policy(PlanModel([j0, j0, j0, j1]), _identity_normalizer(), 1, torch.device("cpu"),
-                                 ensemble=0.01, commit_mm=commit)
-        a = [policy.act(_obs()) for _ in range(4)][3]
-        w = np.exp(-0.01 * np.arange(4))
-        averaged = (w[:3].sum() * j0 + w[3] * j1) / w.sum()
-        assert a[:6] == pytest.approx(j1 if want_commits else averaged, abs=1e-6)  # the chunk is float32
-        assert policy.commits == want_commits
-        policy.act(_obs())  # a fifth query agreeing with the fourth: nothing more is dropped
-        assert policy.commits == want_commits
-
-
 def test_ensembling_the_arm_only_takes_the_gripper_from_the_newest_chunk():
     """At t = 2 (replan 1) three chunks predict 2, 101 and 200 in every dim: the arm gets their ACT
     mean, the gripper the newest chunk's 200; with every dim ensembled the gripper is that mean too."""
@@ -920,8 +884,7 @@ def test_policy_refuses_bad_settings():
     for kw, match in (({"replan": 0}, "replan 0"), ({"replan": 7}, "replan 7"), ({"ensemble": -11.0}, "ensemble"),
                       ({"ensemble": float("nan")}, "ensemble"), ({"noise": "sometimes"}, "noise"),
                       ({"ensemble_dims": "grip"}, "ensemble_dims"), ({"arm_window": -1}, "arm_window"),
-                      ({"arm_window": 2.5}, "arm_window"), ({"commit_mm": -1.0}, "commit_mm"),
-                      ({"commit_mm": float("inf")}, "commit_mm")):
+                      ({"arm_window": 2.5}, "arm_window")):
         args = {"replan": 1} | kw
         with pytest.raises(UserError, match=match):
             evaluate.Policy(model, _identity_normalizer(), args.pop("replan"), torch.device("cpu"), **args)
