@@ -112,7 +112,11 @@ class Attention(nn.Module):
         q = self.q(x).view(B, L, self.n_heads, -1).transpose(1, 2)  # [B, heads, L, D/heads]
         k, v = kv if kv is not None else self.project_kv(x if ctx is None else ctx)
         attn_mask = None if mask is None else mask[:, None, None, :]  # [B, 1, 1, Lk]
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)  # [B, heads, L, D/heads]
+        if q.device.type == "cpu" and torch.is_autocast_enabled("cpu"):  # bf16 training on a CPU: its bf16
+            with torch.autocast("cpu", enabled=False):  # attention backward is ~5x slower than the fp32 one
+                y = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=attn_mask)
+        else:
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)  # [B, heads, L, D/heads]
         return self.out(y.transpose(1, 2).reshape(B, L, D))  # [B, L, D]
 
 

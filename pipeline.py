@@ -115,8 +115,9 @@ def speed(config: str | Path, device: str = "auto", steps: int = 30, latency_cal
     params = train.trainable_parameters(model)
     gen = torch.Generator(device=dev).manual_seed(0)
 
-    def step(batch: dict) -> None:
-        loss, _ = model.loss(batch, 0.9, generator=gen)  # past the switch: the full forecast path runs
+    def step(batch: dict, precision: str = tc.precision) -> None:
+        with train.autocast(dev, precision):
+            loss, _ = model.loss(batch, 0.9, generator=gen)  # past the switch: the full forecast path runs
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, tc.grad_clip)
@@ -145,10 +146,13 @@ def speed(config: str | Path, device: str = "auto", steps: int = 30, latency_cal
         load = timed(lambda: ds.get_batch(next(it)), steps)
         # Model-only and pipeline steps alternate, so that a slow spell of a shared machine slows both
         # and their ratio stays meaningful.
-        model_only, pipe = [], []
+        model_only, pipe, other = [], [], []
+        other_precision = "bf16" if tc.precision == "fp32" else "fp32"  # train.precision's alternative, for the ratio
+        timed(lambda: step(synth, other_precision), 3)  # its warm-up
         for _ in range(steps):
             model_only += timed(lambda: step(synth), 1)
             pipe += timed(lambda: step(train.to_device(ds.get_batch(next(it)), dev)), 1)
+            other += timed(lambda: step(synth, other_precision), 1)
         ds.close()
 
     model.eval()
@@ -163,7 +167,10 @@ def speed(config: str | Path, device: str = "auto", steps: int = 30, latency_cal
     res = {
         "device": str(dev), "torch_threads": torch.get_num_threads(), "variant": m.variant, "batch_size": B,
         "params": model.num_params(),
+        "train_precision": tc.precision,
         "train_samples_per_s_model_only": round(B / med(model_only), 1),
+        f"train_samples_per_s_model_only_{other_precision}": round(B / med(other), 1),
+        "bf16_speedup": round((med(model_only) / med(other)) ** (1 if tc.precision == "fp32" else -1), 3),  # fp32 step time / bf16
         "train_samples_per_s_pipeline": round(B / med(pipe), 1),
         "pipeline_over_model_only": round(med(model_only) / med(pipe), 3),
         "data_loading_ms_per_batch": round(1000 * med(load), 2),

@@ -81,6 +81,12 @@ def to_device(batch: dict, device: torch.device) -> dict:
     return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
 
 
+def autocast(device: torch.device, precision: str) -> torch.autocast:
+    """The training step's precision (`TrainConfig.precision`): bf16 runs the matrix products of the forward
+    pass, and so of its backward, in bfloat16; the weights and their gradients stay fp32."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
+
+
 def trainable_parameters(model: PolicyModule) -> list[torch.nn.Parameter]:
     """The parameters the optimizer updates (a LoRA run freezes the backbone)."""
     return [p for p in model.parameters() if p.requires_grad]
@@ -310,7 +316,8 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
             t0 = time.perf_counter()
             batch = to_device(train_ds.get_batch(next(batches)), device)
             t_data = time.perf_counter() - t0
-            loss, metrics = ddp(batch, frac, gen)  # == model.loss(...); through DDP when distributed
+            with autocast(device, tc.precision):
+                loss, metrics = ddp(batch, frac, gen)  # == model.loss(...); through DDP when distributed
             if not dist.all_finite(loss):
                 raise UserError(f"the loss became {loss.item()} at step {step}; the last good checkpoint "
                                 f"'{last_path}' is kept; lower train.lr or check the data.")

@@ -155,6 +155,43 @@ def test_resume_refuses_a_different_config(dataset, tmp_path):
         train.train(dataset, tmp_path / "none", smoke_cfg(), resume=True, progress=False)
 
 
+def test_bf16_training_runs_its_products_in_bf16_and_keeps_the_weights_fp32(dataset, tmp_path):
+    """train.precision=bf16: on the same weights, batch and draws the loss is within 5 % of fp32's but not
+    equal to it (the products did run in bf16); the attention runs in fp32 on the CPU; the run's
+    weights are fp32 and a resume in fp32 is refused."""
+    cfg = smoke_cfg("train.steps=2", "train.precision=bf16")
+    model = foretac.build_model(cfg).train()
+    batch = synthetic.synthetic_batch(cfg.model, 4)
+    seen = []
+    real = foretac.F.scaled_dot_product_attention
+
+    def spy(q, k, v, **kw):
+        y = real(q, k, v, **kw)  # through autocast, which would run it in bf16
+        seen.append(y.dtype)
+        return y
+
+    losses = {}
+    for precision in ("fp32", "bf16"):
+        with train.autocast(torch.device("cpu"), precision):
+            with pytest.MonkeyPatch.context() as mp:
+                mp.setattr(foretac.F, "scaled_dot_product_attention", spy)
+                losses[precision] = float(model.loss(batch, 0.9, torch.Generator().manual_seed(0))[0].detach())
+    assert losses["bf16"] != losses["fp32"] and losses["bf16"] == pytest.approx(losses["fp32"], rel=0.05)
+    assert seen and set(seen) == {torch.float32}
+    train.train(dataset, tmp_path / "b", cfg, progress=False)
+    ck = foretac.read_checkpoint(tmp_path / "b" / "last.pt")
+    assert ck["config"]["train"]["precision"] == "bf16"
+    assert {v.dtype for v in ck["model"].values() if v.is_floating_point()} == {torch.float32}
+    with pytest.raises(UserError, match="train.precision"):
+        train.train(dataset, tmp_path / "b", smoke_cfg("train.steps=4"), resume=True, progress=False)
+
+
+def test_speed_measures_both_precisions_in_one_run():
+    res = pipeline.speed(SMOKE, steps=2, latency_calls=2, sim_steps=20)
+    assert res["train_precision"] == "fp32" and res["train_samples_per_s_model_only_bf16"] > 0
+    assert res["bf16_speedup"] > 0 and res["train_samples_per_s_model_only"] > 0
+
+
 def test_train_tasks_trains_on_those_tasks_with_their_usual_split(dataset, tmp_path):
     """train.tasks: only those tasks' episodes, each task split as it is among all tasks; a resume with
     other tasks is refused."""
