@@ -262,7 +262,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     res = evaluate.evaluate(args.ckpt, tasks, args.trials, out, condition=args.condition,
                             seed=args.seed, record_dir=args.record, device=args.device, replan=args.replan,
                             ensemble=args.ensemble, noise=args.noise, ensemble_dims=args.ensemble_dims,
-                            arm_window=args.arm_window, make_env=make_env, progress=not args.no_progress, workers=args.workers)
+                            arm_window=args.arm_window, make_env=make_env, progress=not args.no_progress,
+                            workers=args.workers)
     print(evaluate.results_table([res]))
     print(f"results: {out}/results.json, episodes: {out}/episodes.jsonl")
     return 0

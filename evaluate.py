@@ -485,7 +485,8 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
         done[(r["task"], r["seed"])] = r
     output_dir(out, "evaluation results")
     todo = [(task, s) for task in tasks for s in seeds[task] if (task, s) not in done]
-    settings = {k: run_id[k] for k in ("replan", "ensemble", "noise", "ensemble_dims", "arm_window")}  # the workers' Policy
+    rollout_keys = ("replan", "ensemble", "noise", "ensemble_dims", "arm_window")
+    settings = {k: run_id[k] for k in rollout_keys}  # a worker's Policy
     bar = tqdm(total=len(tasks) * trials, initial=len(tasks) * trials - len(todo), desc=f"eval {cfg.model.variant}",
                unit="ep", disable=not progress)
     new, ok = [], sum(done[(t, s)]["success"] for t in tasks for s in seeds[t] if (t, s) in done)

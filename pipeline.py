@@ -147,7 +147,7 @@ def speed(config: str | Path, device: str = "auto", steps: int = 30, latency_cal
         # Model-only and pipeline steps alternate, so that a slow spell of a shared machine slows both
         # and their ratio stays meaningful.
         model_only, pipe, other = [], [], []
-        other_precision = "bf16" if tc.precision == "fp32" else "fp32"  # train.precision's alternative, for the ratio
+        other_precision = "bf16" if tc.precision == "fp32" else "fp32"  # the alternative, for their ratio
         timed(lambda: step(synth, other_precision), 3)  # its warm-up
         for _ in range(steps):
             model_only += timed(lambda: step(synth), 1)
@@ -170,7 +170,8 @@ def speed(config: str | Path, device: str = "auto", steps: int = 30, latency_cal
         "train_precision": tc.precision,
         "train_samples_per_s_model_only": round(B / med(model_only), 1),
         f"train_samples_per_s_model_only_{other_precision}": round(B / med(other), 1),
-        "bf16_speedup": round((med(model_only) / med(other)) ** (1 if tc.precision == "fp32" else -1), 3),  # fp32 step time / bf16
+        # the fp32 step's time over the bf16 one's
+        "bf16_speedup": round((med(model_only) / med(other)) ** (1 if tc.precision == "fp32" else -1), 3),
         "train_samples_per_s_pipeline": round(B / med(pipe), 1),
         "pipeline_over_model_only": round(med(model_only) / med(pipe), 3),
         "data_loading_ms_per_batch": round(1000 * med(load), 2),
