@@ -190,6 +190,9 @@ def test_speed_measures_both_precisions_in_one_run():
     res = pipeline.speed(SMOKE, steps=2, latency_calls=2, sim_steps=20)
     assert res["train_precision"] == "fp32" and res["train_samples_per_s_model_only_bf16"] > 0
     assert res["bf16_speedup"] > 0 and res["train_samples_per_s_model_only"] > 0
+    # the speed-up is the bf16 rate over the fp32 one (each rounded to 0.1 samples/s)
+    assert res["bf16_speedup"] == pytest.approx(res["train_samples_per_s_model_only_bf16"]
+                                                / res["train_samples_per_s_model_only"], rel=0.02)
 
 
 def test_train_tasks_trains_on_those_tasks_with_their_usual_split(dataset, tmp_path):
