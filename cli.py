@@ -6,6 +6,7 @@ Commands
   collect            record demonstrations (a scripted expert in sim, or a person on the real cell)
   train              train a variant on collected demonstrations
   eval               closed-loop success rates in sim (or on the real cell)
+  select             a run's checkpoint by closed-loop success on validation seeds (train.keep_every)
   experts            success table of the scripted controllers (oracle / nominal / tactile)
   bench              the paper's experiments: every variant, Tables I / II, Fig. 4 and 6 (--preset quick|paper)
   export             a checkpoint to ship (rollout weights, config, statistics; no optimizer state)
@@ -123,6 +124,19 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("select", help="choose a run's checkpoint by closed-loop success on validation seeds",
+                       description="Rolls each snapshot kept by train.keep_every out on validation seeds (never the "
+                                   "evaluation seeds), copies the best to RUN/selected.pt and writes RUN/select.json.")
+    p.add_argument("--run", required=True, help="run folder of `train` with step_NNNNNN.pt snapshots")
+    p.add_argument("--steps", default=None, help="comma-separated snapshot steps to compare (default: all kept)")
+    p.add_argument("--trials", type=int, default=5, help="validation trials per task (default: %(default)s)")
+    p.add_argument("--tasks", default="all", help="comma-separated tasks, or 'all'")
+    p.add_argument("--seed", type=int, default=None, help="first validation seed (default: 2·10⁹)")
+    p.add_argument("--workers", type=int, default=None, help="simulator processes, as for eval")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_select)
 
     p = sub.add_parser("demo", help="the main job: evaluate the shipped checkpoint, or collect -> train -> eval",
                        description="Evaluates checkpoints/foretac.pt on every task and records GIFs; with --from-scratch "
@@ -266,6 +280,33 @@ def cmd_eval(args: argparse.Namespace) -> int:
                             workers=args.workers)
     print(evaluate.results_table([res]))
     print(f"results: {out}/results.json, episodes: {out}/episodes.jsonl")
+    return 0
+
+
+def cmd_select(args: argparse.Namespace) -> int:
+    import evaluate
+    from config import MAX_TRIALS, SEED_LIMIT
+
+    tasks = parse_names(args.tasks, TASKS, "task")
+    _check_range("--trials", args.trials, 1, MAX_TRIALS, f"each task has a block of {MAX_TRIALS} seeds")
+    seed = evaluate.VALIDATION_SEED if args.seed is None else args.seed
+    _check_range("--seed", seed, 0, SEED_LIMIT - 1 - 10_000 * len(TASKS), "every task's block of seeds must fit")
+    if not Path(args.run).is_dir():
+        raise UserError(f"--run '{args.run}' is not a folder; pass the --out folder of a `train` run.")
+    steps = None
+    if args.steps is not None:
+        try:
+            steps = [int(x) for x in args.steps.split(",") if x.strip()]
+        except ValueError:
+            raise UserError(f"--steps '{args.steps}' must be comma-separated step numbers, e.g. 10000,11000,12000.") from None
+        if not steps:
+            raise UserError("--steps names no step; give comma-separated step numbers or leave it out for all.")
+    rec = evaluate.select_checkpoint(args.run, args.trials, steps, tasks, seed, args.workers, args.device,
+                                     progress=not args.no_progress)
+    rows = [[s, f"{c['successes']}/{c['trials']}", *(c["tasks"][t] for t in tasks)]
+            for s, c in rec["candidates"].items()]
+    print(format_table(["step", "validation", *tasks], rows))
+    print(f"selected step {rec['selected_step']} -> {rec['selected']}; record: {Path(args.run) / 'select.json'}")
     return 0
 
 

@@ -248,6 +248,8 @@ class TrainConfig:
     log_every: int = 20
     val_every: int = 500
     ckpt_every: int = 500
+    keep_every: int = 0  # > 0 also keeps the rollout weights of every keep_every-th step as step_NNNNNN.pt
+    #   (no optimizer state), the candidates `cli.py select` rolls out on validation seeds; 0 keeps none
     val_batches: int = 8
     init: str | None = None  # checkpoint to initialize from (e.g. a trained `vla`), LoRA applies on top
     tasks: tuple[str, ...] = ()  # train on these tasks' episodes of the data folder only (all when empty):
@@ -282,6 +284,8 @@ class TrainConfig:
                        f"values are 0.99 to 0.9999")
         if self.warmup_steps < 0:
             bad.append(f"warmup_steps {self.warmup_steps} must be >= 0")
+        if self.keep_every < 0:
+            bad.append(f"keep_every {self.keep_every} must be >= 0 (0 keeps no step snapshots)")
         for k in ("log_every", "val_every", "ckpt_every", "val_batches"):
             if getattr(self, k) < 1:
                 bad.append(f"{k} {getattr(self, k)} must be at least 1")

@@ -8,6 +8,8 @@
   forecast MAE on the rollouts (`forecast_errors`) and on the held-out episodes
   (`heldout_forecast_mae`, paper Sec. IV-C), the held-out action error per task and action dim
   (`heldout_action_errors`: where the policy loses precision), optional GIFs (`write_gif`).
+- `select_checkpoint(...)`: a run's snapshot (`train.keep_every`) chosen by closed-loop success on
+  validation seeds (`VALIDATION_SEED`), never the evaluation seeds (`pick_best` is the rule).
 - `results_table(results)`: the Table-I-like text table every command prints.
 
 Shape comments use the axis letters of the glossary at the top of foretac.py.
@@ -32,7 +34,7 @@ from common import (JOINTS, TASKS, UserError, append_jsonl, atomic_path, atomic_
                     output_dir, tally, usable_cores)
 from config import Config, EvalConfig
 from foretac import PolicyModule
-from train import make_dataset, to_device
+from train import make_dataset, snapshot_path, snapshot_steps, to_device
 
 
 class Policy:
@@ -530,6 +532,65 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
             results["action_frame"] = cfg.model.action_frame  # the units of those errors
     atomic_write_text(out / "results.json", json.dumps(results, indent=2))
     return results
+
+
+VALIDATION_SEED = 2_000_000_000  # first seed of `select`'s rollouts: clear of collection seeds (< 10⁹) and
+#   of the evaluation seeds (eval.seed = 10⁹ + 10,000·task + trial), so a selected checkpoint is then
+#   evaluated on episodes that chose nothing
+
+
+def pick_best(scores: dict[int, int]) -> int:
+    """step -> validation successes => the chosen step: the most successes, ties to the later step (the
+    longer-trained one, and the one an unselected run would use)."""
+    if not scores:
+        raise ValueError("no candidates to choose from")
+    return max(scores, key=lambda step: (scores[step], step))
+
+
+def select_checkpoint(run_dir: str | Path, trials: int, steps: Sequence[int] | None = None,
+                      tasks: Sequence[str] = TASKS, seed: int = VALIDATION_SEED, workers: int | None = None,
+                      device: str = "auto", progress: bool = True, make_env: Callable | None = None,
+                      sim_overrides: dict | None = None) -> dict:
+    """Checkpoint selection by closed-loop success on validation seeds, as diffusion_policy keeps its
+    best checkpoints by rollout score, but on seeds that the final evaluation never uses.
+
+    Validation loss does not rank checkpoints by what they do in closed loop (results/), so each
+    snapshot that `train.keep_every` kept (`steps`: these only; None: all of them) is rolled out for
+    `trials` episodes a task from `seed` with the checkpoint's default rollout, into
+    `run_dir/select/step_NNNNNN/` (resumable, as `evaluate`). The one with the most successes
+    (`pick_best`) is copied to `run_dir/selected.pt`; `run_dir/select.json` records every score.
+    -> that record."""
+    run = Path(run_dir)
+    kept = snapshot_steps(run)
+    if not kept:
+        raise UserError(f"'{run}' holds no step snapshots (step_NNNNNN.pt); train with --set train.keep_every=1000 "
+                        f"to keep them, then select.")
+    steps = kept if steps is None else sorted(set(steps))
+    missing = [s for s in steps if s not in kept]
+    if missing:
+        raise UserError(f"'{run}' has no snapshot of step {missing[0]}; it keeps steps {', '.join(map(str, kept))}.")
+    cfg = foretac.checkpoint_config(foretac.read_checkpoint(snapshot_path(run, steps[-1])))
+    block = 10_000 * len(TASKS)  # eval_seed's seeds of one base: base .. base + 10,000·tasks
+    if abs(seed - cfg.eval.seed) < block:
+        raise UserError(f"validation seeds from {seed} overlap the evaluation seeds from {cfg.eval.seed}; pass a "
+                        f"--seed at least {block} away (default {VALIDATION_SEED}), so that the final evaluation "
+                        f"is on episodes the selection never saw.")
+    scores, results = {}, {}
+    for step in steps:
+        ckpt = snapshot_path(run, step)
+        res = evaluate(ckpt, tasks, trials, run / "select" / ckpt.stem, seed=seed, device=device, workers=workers,
+                       progress=progress, make_env=make_env, sim_overrides=sim_overrides)
+        scores[step] = res["average"]["successes"]
+        results[step] = {"successes": scores[step], "trials": res["average"]["trials"],
+                         "tasks": {t: v["successes"] for t, v in res["tasks"].items()}}
+    best = pick_best(scores)
+    with atomic_path(run / "selected.pt") as tmp:
+        tmp.write_bytes(snapshot_path(run, best).read_bytes())
+    record = {"selected_step": best, "selected": str(run / "selected.pt"), "trials_per_task": trials, "seed": seed,
+              "tasks": list(tasks), "rule": "most validation successes; ties to the later step",
+              "candidates": {str(s): results[s] for s in steps}}
+    atomic_write_text(run / "select.json", json.dumps(record, indent=2))
+    return record
 
 
 def summarize(rows: list[dict], tasks: Sequence[str], variant: str, condition: str, ckpt: str) -> dict:

@@ -131,6 +131,16 @@ class WeightAverage:
             b_avg.copy_(b)
 
 
+def snapshot_path(out: str | Path, step: int) -> Path:
+    """Where `train.keep_every` keeps the rollout weights of `step`: out/step_NNNNNN.pt."""
+    return Path(out) / f"step_{step:06d}.pt"
+
+
+def snapshot_steps(out: str | Path) -> list[int]:
+    """The steps whose snapshots `out` holds (`snapshot_path`), ascending."""
+    return sorted(int(p.stem[5:]) for p in Path(out).glob("step_*.pt") if p.stem[5:].isdigit())
+
+
 def step_seed(seed: int, rank: int, step: int) -> int:
     """Seed of the flow-time and noise draws of one optimizer step on one rank.
 
@@ -287,12 +297,14 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
     norm_state = normalizer.state_dict()
     data_seeds = sorted({int(e["seed"]) for e in meta["episodes"]})
 
+    def saved_extra() -> dict:
+        return {"best_val": best, "variant": m.variant, "data": str(data_dir), "data_seeds": data_seeds,
+                "sim_config": json.dumps(meta.get("sim_config")), "condition": str(meta.get("condition")),
+                "expert": meta["expert"],
+                "train_files": [str(f) for f in train_files], "val_files": [str(f) for f in val_files]}
+
     def save(path: Path, at: int) -> None:
-        extra = {"best_val": best, "variant": m.variant, "data": str(data_dir), "data_seeds": data_seeds,
-                 "sim_config": json.dumps(meta.get("sim_config")), "condition": str(meta.get("condition")),
-                 "expert": meta["expert"],
-                 "train_files": [str(f) for f in train_files], "val_files": [str(f) for f in val_files]}
-        foretac.save_checkpoint(path, rollout_model, cfg, norm_state, at, opt.state_dict(), extra,
+        foretac.save_checkpoint(path, rollout_model, cfg, norm_state, at, opt.state_dict(), saved_extra(),
                                 train_model=None if ema is None else model)
 
     sampler = data.BatchSampler(len(train_ds), tc.batch_size, tc.seed, dist.rank, dist.world)
@@ -350,6 +362,9 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
                         save(out / "best.pt", step)
             if dist.main and (step % tc.ckpt_every == 0 or step == end):
                 save(last_path, step)
+            if dist.main and tc.keep_every and step % tc.keep_every == 0:
+                foretac.save_checkpoint(snapshot_path(out, step), rollout_model, cfg, norm_state, step, None,
+                                        {**saved_extra(), "snapshot": True})
             bar.update(1)
         if interrupted:
             if dist.main:

@@ -151,6 +151,12 @@ def test_user_errors_exit_2_with_one_sentence(dataset, trained, tmp_path, capsys
         (["experts", "--trials", "1", "--out", "/proc/foretac_experts.json"], "/proc/foretac_experts.json"),
         (["speed", "--config", str(SMOKE), "--out", "/proc/foretac_speed.json"], "/proc/foretac_speed.json"),
         (["speed", "--config", str(SMOKE), "--out", str(tmp_path)], "is a folder"),
+        (["select", "--run", str(tmp_path / "missing")], "is not a folder"),
+        (["select", "--run", str(run)], "train.keep_every"),  # trained without snapshots
+        (["select", "--run", str(run), "--steps", "10k"], "--steps"),
+        (["select", "--run", str(run), "--trials", "0"], "--trials"),
+        (["select", "--run", str(run), "--seed", "-1"], "--seed"),
+        (["select", "--run", str(run), "--tasks", "juggle"], "juggle"),
     ]
     for args, word in cases:
         assert cli.main(args) == 2, args

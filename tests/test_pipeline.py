@@ -576,6 +576,57 @@ def test_policy_and_evaluate_resume(dataset, tmp_path):
     assert table[7] == "foretac (normal): failures: peg 2 unknown; chip 2 unknown"
 
 
+def test_pick_best_takes_most_successes_and_ties_to_the_later_step():
+    assert evaluate.pick_best({10000: 12, 11000: 15, 12000: 14}) == 11000
+    assert evaluate.pick_best({10000: 15, 11000: 9, 12000: 15}) == 12000
+    assert evaluate.pick_best({12000: 3, 10000: 3}) == 12000  # the order of the dict changes nothing
+    with pytest.raises(ValueError):
+        evaluate.pick_best({})
+
+
+def test_keep_every_snapshots_and_select_on_validation_seeds(dataset, tmp_path, monkeypatch):
+    run = tmp_path / "r"
+    train.train(dataset, run, smoke_cfg("train.steps=4", "train.keep_every=2"), progress=False)
+    assert train.snapshot_steps(run) == [2, 4]
+    snap = foretac.read_checkpoint(run / "step_000004.pt")
+    assert snap["optimizer"] is None and "train_model" not in snap and snap["step"] == 4
+    last = weights(run / "last.pt")
+    assert all(torch.equal(v, last[k]) for k, v in snap["model"].items())  # the rollout weights of that step
+    assert not all(torch.equal(v, last[k]) for k, v in weights(run / "step_000002.pt").items())
+    # closed loop on the line env: no snapshot succeeds, so the tie goes to the later step
+    rec = evaluate.select_checkpoint(run, 2, tasks=["peg", "chip"], make_env=lambda task: _LineEnv(), progress=False)
+    assert rec["selected_step"] == 4 and set(rec["candidates"]) == {"2", "4"}
+    assert (run / "selected.pt").read_bytes() == (run / "step_000004.pt").read_bytes()
+    assert json.loads((run / "select.json").read_text()) == rec
+    for step in ("000002", "000004"):
+        eps = [json.loads(x) for x in (run / "select" / f"step_{step}" / "episodes.jsonl").read_text().splitlines()]
+        assert len(eps) == 4 and all(r["seed"] >= evaluate.VALIDATION_SEED for r in eps)
+    # a rerun resumes from the episodes already there: nothing is rolled out again
+    again = evaluate.select_checkpoint(run, 2, tasks=["peg", "chip"], make_env=lambda task: 1 / 0, progress=False)
+    assert again == rec
+    # the rule on scores that differ: the earlier snapshot wins when it succeeds more often
+    real = evaluate.evaluate
+
+    def scored(ckpt, tasks, trials, out_dir, **kw):
+        k = {2: 3, 4: 1}[foretac.read_checkpoint(ckpt)["step"]]
+        return {"average": {"successes": k, "trials": 4}, "tasks": {"peg": {"successes": k}}}
+
+    monkeypatch.setattr(evaluate, "evaluate", scored)
+    rec = evaluate.select_checkpoint(run, 2, tasks=["peg"], progress=False)
+    assert rec["selected_step"] == 2 and (run / "selected.pt").read_bytes() == (run / "step_000002.pt").read_bytes()
+    monkeypatch.setattr(evaluate, "evaluate", real)
+    # validation seeds that overlap the evaluation seeds, a step never kept, a run without snapshots
+    with pytest.raises(UserError, match="overlap the evaluation seeds"):
+        evaluate.select_checkpoint(run, 2, seed=EvalConfig().seed + 5, make_env=lambda task: 1 / 0, progress=False)
+    with pytest.raises(UserError, match="no snapshot of step 3"):
+        evaluate.select_checkpoint(run, 2, steps=[3, 4], make_env=lambda task: 1 / 0, progress=False)
+    train.train(dataset, tmp_path / "plain", smoke_cfg("train.steps=2"), progress=False)
+    with pytest.raises(UserError, match="train.keep_every"):
+        evaluate.select_checkpoint(tmp_path / "plain", 2, progress=False)
+    with pytest.raises(ValueError, match="keep_every"):
+        TrainConfig(keep_every=-1)
+
+
 @pytest.mark.slow
 def test_parallel_workers_give_the_episodes_of_one_process(dataset, tmp_path, monkeypatch):
     """eval --workers 2: two spawned simulator processes, one torch thread each, write the records (and GIFs)
