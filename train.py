@@ -7,7 +7,8 @@
   switch at `model.curriculum_switch` of the steps (the model reads `progress = step / steps`),
   optional weight averaging (`WeightAverage`, `train.ema_decay`: the average is what validation, the
   checkpoints' "model" and rollouts use), JSONL log, validation loss + forecast MAE (`validate`),
-  atomic checkpoints (`last.pt`, `best.pt`),
+  atomic checkpoints (`last.pt`, `best.pt`, and with `train.keep_every` the rollout weights of every
+  keep_every-th step, `snapshot_path`, for `cli.py select`),
   exact resume, NaN stop, and DistributedDataParallel when launched by torchrun (gloo on CPU, nccl
   on GPU).
 - Every optimizer step reseeds its flow-time and noise draws from (seed, rank, step) (`step_seed`),
