@@ -290,7 +290,7 @@ def cmd_select(args: argparse.Namespace) -> int:
     tasks = parse_names(args.tasks, TASKS, "task")
     _check_range("--trials", args.trials, 1, MAX_TRIALS, f"each task has a block of {MAX_TRIALS} seeds")
     seed = evaluate.VALIDATION_SEED if args.seed is None else args.seed
-    _check_range("--seed", seed, 0, SEED_LIMIT - 1 - 10_000 * len(TASKS), "every task's block of seeds must fit")
+    _check_range("--seed", seed, 0, SEED_LIMIT - evaluate.SEED_BLOCK, "every task's block of seeds must fit")
     if not Path(args.run).is_dir():
         raise UserError(f"--run '{args.run}' is not a folder; pass the --out folder of a `train` run.")
     steps = None

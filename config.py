@@ -248,8 +248,9 @@ class TrainConfig:
     log_every: int = 20
     val_every: int = 500
     ckpt_every: int = 500
-    keep_every: int = 0  # > 0 also keeps the rollout weights of every keep_every-th step as step_NNNNNN.pt
-    #   (no optimizer state), the candidates `cli.py select` rolls out on validation seeds; 0 keeps none
+    keep_every: int = 0  # > 0 also keeps the rollout weights of every keep_every-th step and of the last as
+    #   step_NNNNNN.pt (no optimizer state), the candidates `cli.py select` rolls out on validation seeds;
+    #   0 keeps none. A --resume may turn it on or off
     val_batches: int = 8
     init: str | None = None  # checkpoint to initialize from (e.g. a trained `vla`), LoRA applies on top
     tasks: tuple[str, ...] = ()  # train on these tasks' episodes of the data folder only (all when empty):

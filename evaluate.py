@@ -32,7 +32,7 @@ import foretac
 import sim
 from common import (JOINTS, TASKS, UserError, append_jsonl, atomic_path, atomic_write_text, format_table, make_pool,
                     output_dir, tally, usable_cores)
-from config import Config, EvalConfig
+from config import MAX_TRIALS, Config, EvalConfig
 from foretac import PolicyModule
 from train import make_dataset, snapshot_path, snapshot_steps, to_device
 
@@ -154,6 +154,17 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     mid = (p + z * z / (2 * n)) / den
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
     return max(0.0, mid - half), min(1.0, mid + half)
+
+
+VALIDATION_SEED = 2_000_000_000  # first seed of `select`'s rollouts: clear of collection seeds (< 10⁹) and
+#   of the evaluation seeds (eval.seed = 10⁹ + 10,000·task + trial), so a selected checkpoint is then
+#   evaluated on episodes that chose nothing
+SEED_BLOCK = MAX_TRIALS * len(TASKS)  # every seed `eval_seed` derives from one base lies in [base, base + SEED_BLOCK)
+
+
+def seed_blocks_overlap(a: int, b: int) -> bool:
+    """Whether the seed blocks of two bases share a seed (`eval_seed`: [base, base + SEED_BLOCK) each)."""
+    return abs(a - b) < SEED_BLOCK
 
 
 def eval_seed(base: int, task_index: int, trial: int) -> int:
@@ -464,10 +475,16 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
     base = cfg.eval.seed if seed is None else seed
     seeds = {task: [eval_seed(base, TASKS.index(task) if task in TASKS else ti, k) for k in range(trials)]
              for ti, task in enumerate(tasks)}
-    used = set(ck["extra"].get("data_seeds", [])) & {s for v in seeds.values() for s in v}
+    wanted = {s for v in seeds.values() for s in v}
+    used = set(ck["extra"].get("data_seeds", [])) & wanted
     if used:
         raise UserError(f"evaluation seed {min(used)} was used to collect the training data; pass a --seed far from "
                         f"the collection seeds (default {EvalConfig().seed}).")
+    chose = [b for b in ck["extra"].get("selection_seeds", []) if seed_blocks_overlap(b, base)]
+    if chose:
+        raise UserError(f"evaluation seeds from {base} overlap the validation seeds from {chose[0]} that chose this "
+                        f"checkpoint (`select`); pass a --seed at least {SEED_BLOCK} away from them "
+                        f"(default {EvalConfig().seed}).")
     sim_settings = {} if make_env is not None else {**trained_sim_settings(ck), **(sim_overrides or {})}
     if sim_settings:
         sim.config_from(sim_settings)  # a bad field fails here, before any folder is made
@@ -534,11 +551,6 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
     return results
 
 
-VALIDATION_SEED = 2_000_000_000  # first seed of `select`'s rollouts: clear of collection seeds (< 10⁹) and
-#   of the evaluation seeds (eval.seed = 10⁹ + 10,000·task + trial), so a selected checkpoint is then
-#   evaluated on episodes that chose nothing
-
-
 def pick_best(scores: dict[int, int]) -> int:
     """step -> validation successes => the chosen step: the most successes, ties to the later step (the
     longer-trained one, and the one an unselected run would use)."""
@@ -549,8 +561,7 @@ def pick_best(scores: dict[int, int]) -> int:
 
 def select_checkpoint(run_dir: str | Path, trials: int, steps: Sequence[int] | None = None,
                       tasks: Sequence[str] = TASKS, seed: int = VALIDATION_SEED, workers: int | None = None,
-                      device: str = "auto", progress: bool = True, make_env: Callable | None = None,
-                      sim_overrides: dict | None = None) -> dict:
+                      device: str = "auto", progress: bool = True, make_env: Callable | None = None) -> dict:
     """Checkpoint selection by closed-loop success on validation seeds, as diffusion_policy keeps its
     best checkpoints by rollout score, but on seeds that the final evaluation never uses.
 
@@ -558,9 +569,9 @@ def select_checkpoint(run_dir: str | Path, trials: int, steps: Sequence[int] | N
     snapshot that `train.keep_every` kept (`steps`: these only; None: all of them) is rolled out for
     `trials` episodes a task from `seed` with the checkpoint's default rollout, into
     `run_dir/select/step_NNNNNN/` (resumable, as `evaluate`). The one with the most successes
-    (`pick_best`) is copied to `run_dir/selected.pt`; `run_dir/select.json` records every score.
-    -> that record."""
-    run = Path(run_dir)
+    (`pick_best`) is written to `run_dir/selected.pt` with those validation seeds in it, which
+    `evaluate` then refuses; `run_dir/select.json` records every score. -> that record."""
+    run = Path(run_dir).resolve()  # the episode logs key on the checkpoint's path: the same from any folder
     kept = snapshot_steps(run)
     if not kept:
         raise UserError(f"'{run}' holds no step snapshots (step_NNNNNN.pt); train with --set train.keep_every=1000 "
@@ -570,22 +581,24 @@ def select_checkpoint(run_dir: str | Path, trials: int, steps: Sequence[int] | N
     if missing:
         raise UserError(f"'{run}' has no snapshot of step {missing[0]}; it keeps steps {', '.join(map(str, kept))}.")
     cfg = foretac.checkpoint_config(foretac.read_checkpoint(snapshot_path(run, steps[-1])))
-    block = 10_000 * len(TASKS)  # eval_seed's seeds of one base: base .. base + 10,000·tasks
-    if abs(seed - cfg.eval.seed) < block:
+    if seed_blocks_overlap(seed, cfg.eval.seed):
         raise UserError(f"validation seeds from {seed} overlap the evaluation seeds from {cfg.eval.seed}; pass a "
-                        f"--seed at least {block} away (default {VALIDATION_SEED}), so that the final evaluation "
-                        f"is on episodes the selection never saw.")
+                        f"--seed at least {SEED_BLOCK} away (default {VALIDATION_SEED}), so that the final "
+                        f"evaluation is on episodes the selection never saw.")
     scores, results = {}, {}
     for step in steps:
         ckpt = snapshot_path(run, step)
         res = evaluate(ckpt, tasks, trials, run / "select" / ckpt.stem, seed=seed, device=device, workers=workers,
-                       progress=progress, make_env=make_env, sim_overrides=sim_overrides)
+                       progress=progress, make_env=make_env)
         scores[step] = res["average"]["successes"]
         results[step] = {"successes": scores[step], "trials": res["average"]["trials"],
                          "tasks": {t: v["successes"] for t, v in res["tasks"].items()}}
     best = pick_best(scores)
+    ck = foretac.read_checkpoint(snapshot_path(run, best))
+    ck["extra"]["selection_seeds"] = sorted({*ck["extra"].get("selection_seeds", []), seed})  # bases of the blocks
+    ck["extra"]["selected_from"] = {"step": best, "trials_per_task": trials, "tasks": list(tasks)}
     with atomic_path(run / "selected.pt") as tmp:
-        tmp.write_bytes(snapshot_path(run, best).read_bytes())
+        torch.save(ck, tmp)
     record = {"selected_step": best, "selected": str(run / "selected.pt"), "trials_per_task": trials, "seed": seed,
               "tasks": list(tasks), "rule": "most validation successes; ties to the later step",
               "candidates": {str(s): results[s] for s in steps}}

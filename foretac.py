@@ -796,7 +796,7 @@ def save_checkpoint(path: str | Path, model: PolicyModule, cfg: Config, normaliz
         torch.save(payload, tmp)
 
 
-EXPORT_EXTRA = ("variant", "data_seeds", "sim_config", "condition", "expert", "best_val")  # what a rollout needs
+EXPORT_EXTRA = ("variant", "data_seeds", "selection_seeds", "sim_config", "condition", "expert", "best_val")  # what a rollout needs
 
 
 def export_checkpoint(src: str | Path, dst: str | Path, raw: bool = False) -> dict:
@@ -807,7 +807,7 @@ def export_checkpoint(src: str | Path, dst: str | Path, raw: bool = False) -> di
     ck = read_checkpoint(src)
     if raw and "train_model" not in ck:
         raise UserError(f"checkpoint '{src}' has no raw weights apart from its rollout weights (it was trained "
-                        f"without train.ema_decay); export it without --raw.")
+                        f"without train.ema_decay, or is a step snapshot); export it without --raw.")
     extra = {k: ck["extra"][k] for k in EXPORT_EXTRA if k in ck["extra"]}
     extra["exported_from"] = {"path": Path(src).name, "step": int(ck["step"]), "raw_weights": raw,
                               "data": Path(str(ck["extra"].get("data", ""))).name}

@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import signal
 import threading
 import time
@@ -132,14 +133,19 @@ class WeightAverage:
             b_avg.copy_(b)
 
 
+RESUME_MAY_CHANGE = ("train.keep_every",)  # settings a --resume may change: they change no weight
+
+
 def snapshot_path(out: str | Path, step: int) -> Path:
     """Where `train.keep_every` keeps the rollout weights of `step`: out/step_NNNNNN.pt."""
     return Path(out) / f"step_{step:06d}.pt"
 
 
 def snapshot_steps(out: str | Path) -> list[int]:
-    """The steps whose snapshots `out` holds (`snapshot_path`), ascending."""
-    return sorted(int(p.stem[5:]) for p in Path(out).glob("step_*.pt") if p.stem[5:].isdigit())
+    """The steps whose snapshots `out` holds (files named exactly as `snapshot_path` names them), ascending."""
+    names = (p.name for p in Path(out).glob("step_*.pt"))
+    steps = (int(m.group(1)) for n in names if (m := re.fullmatch(r"step_([0-9]+)\.pt", n)))
+    return sorted(s for s in set(steps) if snapshot_path(out, s).is_file())
 
 
 def step_seed(seed: int, rank: int, step: int) -> int:
@@ -251,13 +257,14 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
         if not last_path.is_file():
             raise UserError(f"--resume was given but '{last_path}' does not exist; drop --resume to start a new run.")
         ck = foretac.read_checkpoint(last_path)
-        diff = config_diff(foretac.checkpoint_config(ck), cfg, ("model", "train"))
+        diff = [k for k in config_diff(foretac.checkpoint_config(ck), cfg, ("model", "train"))
+                if k not in RESUME_MAY_CHANGE]
         if diff:
             raise UserError(f"cannot resume '{last_path}': its config differs in {', '.join(diff)}; "
                             f"use the same config and --set values, or a new --out folder.")
         normalizer = data.Normalizer.from_state_dict(ck["normalizer"])
     else:
-        if last_path.exists():
+        if last_path.exists() or snapshot_steps(out):
             raise UserError(f"'{out}' already holds a run; pass --resume to continue it or choose a new --out folder.")
         if m.lora_rank > 0 and not tc.init:
             raise UserError("model.lora_rank > 0 freezes the backbone, so it needs train.init (--init CKPT) to start "
@@ -363,7 +370,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
                         save(out / "best.pt", step)
             if dist.main and (step % tc.ckpt_every == 0 or step == end):
                 save(last_path, step)
-            if dist.main and tc.keep_every and step % tc.keep_every == 0:
+            if dist.main and tc.keep_every and (step % tc.keep_every == 0 or step == tc.steps):
                 foretac.save_checkpoint(snapshot_path(out, step), rollout_model, cfg, norm_state, step, None,
                                         {**saved_extra(), "snapshot": True})
             bar.update(1)

@@ -586,43 +586,66 @@ def test_pick_best_takes_most_successes_and_ties_to_the_later_step():
 
 def test_keep_every_snapshots_and_select_on_validation_seeds(dataset, tmp_path, monkeypatch):
     run = tmp_path / "r"
-    train.train(dataset, run, smoke_cfg("train.steps=4", "train.keep_every=2"), progress=False)
-    assert train.snapshot_steps(run) == [2, 4]
-    snap = foretac.read_checkpoint(run / "step_000004.pt")
-    assert snap["optimizer"] is None and "train_model" not in snap and snap["step"] == 4
-    last = weights(run / "last.pt")
-    assert all(torch.equal(v, last[k]) for k, v in snap["model"].items())  # the rollout weights of that step
-    assert not all(torch.equal(v, last[k]) for k, v in weights(run / "step_000002.pt").items())
+    train.train(dataset, run, smoke_cfg("train.steps=5", "train.keep_every=2", "train.ema_decay=0.9"), progress=False)
+    assert train.snapshot_steps(run) == [2, 4, 5]  # every keep_every-th step and the last
+    snap, last = foretac.read_checkpoint(run / "step_000005.pt"), foretac.read_checkpoint(run / "last.pt")
+    assert snap["optimizer"] is None and "train_model" not in snap and snap["step"] == 5
+    assert all(torch.equal(v, last["model"][k]) for k, v in snap["model"].items())  # the averaged weights
+    assert not all(torch.equal(v, last["train_model"][k]) for k, v in snap["model"].items())
+    assert not all(torch.equal(v, last["model"][k]) for k, v in weights(run / "step_000002.pt").items())
     # closed loop on the line env: no snapshot succeeds, so the tie goes to the later step
     rec = evaluate.select_checkpoint(run, 2, tasks=["peg", "chip"], make_env=lambda task: _LineEnv(), progress=False)
-    assert rec["selected_step"] == 4 and set(rec["candidates"]) == {"2", "4"}
-    assert (run / "selected.pt").read_bytes() == (run / "step_000004.pt").read_bytes()
+    assert rec["selected_step"] == 5 and set(rec["candidates"]) == {"2", "4", "5"}
+    chosen = foretac.read_checkpoint(run / "selected.pt")
+    assert all(torch.equal(v, snap["model"][k]) for k, v in chosen["model"].items()) and chosen["step"] == 5
+    assert chosen["extra"]["selection_seeds"] == [evaluate.VALIDATION_SEED]
     assert json.loads((run / "select.json").read_text()) == rec
-    for step in ("000002", "000004"):
+    for step in ("000002", "000004", "000005"):
         eps = [json.loads(x) for x in (run / "select" / f"step_{step}" / "episodes.jsonl").read_text().splitlines()]
         assert len(eps) == 4 and all(r["seed"] >= evaluate.VALIDATION_SEED for r in eps)
-    # a rerun resumes from the episodes already there: nothing is rolled out again
-    again = evaluate.select_checkpoint(run, 2, tasks=["peg", "chip"], make_env=lambda task: 1 / 0, progress=False)
+    # a rerun resumes from the episodes already there, from another working folder too: nothing runs again
+    monkeypatch.chdir(tmp_path)
+    again = evaluate.select_checkpoint("r", 2, tasks=["peg", "chip"], make_env=lambda task: 1 / 0, progress=False)
     assert again == rec
+    # the selected checkpoint refuses an evaluation on the seeds that chose it, and takes the usual ones
+    with pytest.raises(UserError, match="chose this checkpoint"):
+        evaluate.evaluate(run / "selected.pt", ["peg"], 1, tmp_path / "e", seed=evaluate.VALIDATION_SEED + 3,
+                          make_env=lambda task: _LineEnv(), progress=False)
+    assert not (tmp_path / "e").exists()
+    res = evaluate.evaluate(run / "selected.pt", ["peg"], 1, tmp_path / "e", make_env=lambda task: _LineEnv(),
+                            progress=False)
+    assert res["average"]["trials"] == 1
     # the rule on scores that differ: the earlier snapshot wins when it succeeds more often
     real = evaluate.evaluate
 
     def scored(ckpt, tasks, trials, out_dir, **kw):
-        k = {2: 3, 4: 1}[foretac.read_checkpoint(ckpt)["step"]]
+        k = {2: 1, 4: 3, 5: 2}[foretac.read_checkpoint(ckpt)["step"]]
         return {"average": {"successes": k, "trials": 4}, "tasks": {"peg": {"successes": k}}}
 
     monkeypatch.setattr(evaluate, "evaluate", scored)
     rec = evaluate.select_checkpoint(run, 2, tasks=["peg"], progress=False)
-    assert rec["selected_step"] == 2 and (run / "selected.pt").read_bytes() == (run / "step_000002.pt").read_bytes()
+    assert rec["selected_step"] == 4 and foretac.read_checkpoint(run / "selected.pt")["step"] == 4
     monkeypatch.setattr(evaluate, "evaluate", real)
     # validation seeds that overlap the evaluation seeds, a step never kept, a run without snapshots
+    e = EvalConfig().seed
+    assert evaluate.seed_blocks_overlap(e - 39_999, e) and not evaluate.seed_blocks_overlap(e + 40_000, e)
+    assert evaluate.seed_blocks_overlap(e + 39_999, e) and not evaluate.seed_blocks_overlap(e - 40_000, e)
     with pytest.raises(UserError, match="overlap the evaluation seeds"):
-        evaluate.select_checkpoint(run, 2, seed=EvalConfig().seed + 5, make_env=lambda task: 1 / 0, progress=False)
+        evaluate.select_checkpoint(run, 2, seed=e - 5, make_env=lambda task: 1 / 0, progress=False)
     with pytest.raises(UserError, match="no snapshot of step 3"):
         evaluate.select_checkpoint(run, 2, steps=[3, 4], make_env=lambda task: 1 / 0, progress=False)
-    train.train(dataset, tmp_path / "plain", smoke_cfg("train.steps=2"), progress=False)
+    train.train(dataset, tmp_path / "plain", smoke_cfg("train.steps=4"), stop_at=2, progress=False)
     with pytest.raises(UserError, match="train.keep_every"):
         evaluate.select_checkpoint(tmp_path / "plain", 2, progress=False)
+    # snapshots can be turned on at a resume (they change no weight); a folder of snapshots is a run
+    train.train(dataset, tmp_path / "plain", smoke_cfg("train.steps=4", "train.keep_every=4"), resume=True,
+                progress=False)
+    assert train.snapshot_steps(tmp_path / "plain") == [4]
+    (tmp_path / "plain" / "last.pt").unlink()
+    with pytest.raises(UserError, match="already holds a run"):
+        train.train(dataset, tmp_path / "plain", smoke_cfg("train.steps=4"), progress=False)
+    (run / "step_12.pt").write_bytes(b"")  # not a name train writes
+    assert train.snapshot_steps(run) == [2, 4, 5]
     with pytest.raises(ValueError, match="keep_every"):
         TrainConfig(keep_every=-1)
 
