@@ -127,7 +127,7 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("select", help="choose a run's checkpoint by closed-loop success on validation seeds",
                        description="Rolls each snapshot kept by train.keep_every out on validation seeds (never the "
-                                   "evaluation seeds), copies the best to RUN/selected.pt and writes RUN/select.json.")
+                                   "evaluation seeds), writes the best to RUN/selected.pt and every score to RUN/select.json.")
     p.add_argument("--run", required=True, help="run folder of `train` with step_NNNNNN.pt snapshots")
     p.add_argument("--steps", default=None, help="comma-separated snapshot steps to compare (default: all kept)")
     p.add_argument("--trials", type=int, default=5, help="validation trials per task (default: %(default)s)")

@@ -143,9 +143,8 @@ def snapshot_path(out: str | Path, step: int) -> Path:
 
 def snapshot_steps(out: str | Path) -> list[int]:
     """The steps whose snapshots `out` holds (files named exactly as `snapshot_path` names them), ascending."""
-    names = (p.name for p in Path(out).glob("step_*.pt"))
-    steps = (int(m.group(1)) for n in names if (m := re.fullmatch(r"step_([0-9]+)\.pt", n)))
-    return sorted(s for s in set(steps) if snapshot_path(out, s).is_file())
+    found = (re.fullmatch(r"step_([0-9]+)\.pt", p.name) for p in Path(out).glob("step_*.pt"))
+    return sorted(int(m[1]) for m in found if m and m[0] == snapshot_path(out, int(m[1])).name)
 
 
 def step_seed(seed: int, rank: int, step: int) -> int:
