@@ -117,6 +117,9 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
                         "among them (default: 2 on a CPU with 2 cores or more, else 1; recorded with the run, as "
                         "the thread count changes the rollouts)")
     p.add_argument("--out", default=None, help="results folder (default: beside the checkpoint, eval_<condition>)")
+    p.add_argument("--sim-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="simulator setting (a sim.SimConfig field) over those the training data was collected "
+                        "with, e.g. peg_chamfer=0.008; recorded with the run")
     p.add_argument("--env", choices=("sim", "real"), default="sim")
     p.add_argument("--robot", default="configs/robot.yaml", help="robot config for --env real")
     p.add_argument("--dry-run", action="store_true", help="--env real: read every sensor, command no motion")
@@ -258,6 +261,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.env == "sim" and args.condition not in CONDITIONS:
         raise UserError(f"unknown condition '{args.condition}'; choose from {', '.join(CONDITIONS)}.")
 
+    if args.env == "real" and args.sim_set:
+        raise UserError("--sim-set only applies to the simulator; drop it with --env real.")
+    sim_config = _sim_overrides(args.sim_set)
     out = args.out or str(Path(args.ckpt).parent / f"eval_{args.condition}")
     make_env = None
     if args.env == "real":
@@ -277,7 +283,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
                             seed=args.seed, record_dir=args.record, device=args.device, replan=args.replan,
                             ensemble=args.ensemble, noise=args.noise, ensemble_dims=args.ensemble_dims,
                             arm_window=args.arm_window, make_env=make_env, progress=not args.no_progress,
-                            workers=args.workers)
+                            workers=args.workers, sim_overrides=sim_config or None)
     print(evaluate.results_table([res]))
     print(f"results: {out}/results.json, episodes: {out}/episodes.jsonl")
     return 0

@@ -42,7 +42,8 @@ Design choices
 - **Scripted controllers** (`Expert`, one per mode of `MODES`): Cartesian smoothstep moves of the grasp
   point, turned into joint targets by `kinematics.ur_ik`. Every controller adds 0.5-0.8 s free-space
   detours of 1-2.5 cm that it returns from (`detours`; executed, but recorded as the unperturbed path,
-  as in DART, so demonstrations show recoveries and never the detour itself). `oracle` reads the
+  as in DART, so demonstrations show recoveries and never the detour itself); the peg's last approach
+  above the block may also veer 2-6 mm sideways and come back before contact. `oracle` reads the
   hidden variable; `nominal` assumes the nominal value (hole where drawn, 80 g chip, 3/4 turn, 1000 N/m board);
   `tactile` gets it from the pads: slides the peg toward the weaker pad while the chamfer pushes, raises
   the grip 1.5x each time a 12 mm lift test shows slip, turns the cap a quarter at a time and tests
@@ -562,6 +563,8 @@ class Expert:
 
     YAW_RATE = 0.9 * math.pi  # rad/s of wrist rotation, under the 180 deg/s joint limit
     PERTURB_P, PERTURB_SIZE = 0.5, (0.01, 0.025)  # chance per free-space move, size (m) of a detour
+    FINE_P, FINE_SIZE = 0.5, (0.002, 0.006)  # chance per final approach, size (m) of its sideways detour: the
+    #   few mm by which a learned policy arrives beside the peg's hole, which the free-space detours never show
 
     def __init__(self, env: Env, mode: str, detours: bool = True):
         if mode not in MODES:
@@ -607,8 +610,11 @@ class Expert:
         return a
 
     def _move(self, target, speed: float, yaw: float | None = None, grip: float | None = None,
-              perturb: bool = False) -> Iterator[np.ndarray]:
-        """Smoothstep Cartesian move of the TCP (and yaw, grip) to the target at about `speed` m/s."""
+              perturb: bool = False, fine: bool = False) -> Iterator[np.ndarray]:
+        """Smoothstep Cartesian move of the TCP (and yaw, grip) to the target at about `speed` m/s.
+
+        `perturb`: maybe a free-space detour (`PERTURB_*`). `fine`: maybe a sideways (x-y) detour of a few mm
+        (`FINE_*`) over the first 80 % of the move, for a last approach that ends just above a contact."""
         p0, y0, g0 = self.tcp.copy(), self.yaw, self.grip
         p1 = np.asarray(target, dtype=float)
         y1 = y0 if yaw is None else yaw
@@ -622,6 +628,10 @@ class Expert:
             d *= self.rng.uniform(*self.PERTURB_SIZE) / np.linalg.norm(d)
             start = int(self.rng.integers(0, n // 2))
             bump = (d, start, min(n, start + int(self.rng.integers(30, 50))))  # 0.5-0.8 s: < 0.1 g
+        elif fine and self.detours and self.rng.random() < self.FINE_P:
+            d = np.append(self.rng.normal(size=2), 0.0)
+            d *= self.rng.uniform(*self.FINE_SIZE) / np.linalg.norm(d)
+            bump = (d, 0, max(2, int(0.8 * n)))  # back on the path before the last fifth of the move
         for i in range(1, n + 1):
             s = i / n
             s = s * s * (3 - 2 * s)
@@ -679,7 +689,7 @@ class Expert:
         dz = t.held[1] + t.PEG_HALF[2]  # TCP height above the peg's bottom
         dy = t.hidden["hole_offset_y"] if self.mode == "oracle" else 0.0
         yield from self._move((hx, hy + dy, zt + dz + 0.04), 0.15, perturb=True)
-        yield from self._move((hx, hy + dy, zt + dz + 0.003), 0.06)
+        yield from self._move((hx, hy + dy, zt + dz + 0.003), 0.06, fine=True)
         bottom = zt + dz - cfg.peg_depth - 0.006
         if self.mode != "tactile":
             yield from self._move((hx, hy + dy, bottom), 0.02)

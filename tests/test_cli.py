@@ -69,6 +69,19 @@ def test_eval_prints_the_table_and_writes_json_jsonl_and_gifs(trained, tmp_path,
     assert "forecast MAE on rollouts" in printed and f"results: {out}/results.json" in printed
 
 
+@pytest.mark.slow
+def test_eval_sim_set_is_recorded_and_a_resume_with_another_cell_is_refused(trained, tmp_path, capsys):
+    run, _ = trained
+    out = tmp_path / "eval"
+    args = ["eval", "--ckpt", str(run / "last.pt"), "--tasks", "peg", "--trials", "1", "--out", str(out), "--no-progress"]
+    assert cli.main(args + ["--sim-set", "peg_depth=0.01"]) == 0
+    assert json.loads((out / "episodes.jsonl").read_text().splitlines()[0])["sim"] == {"peg_depth": 0.01}
+    capsys.readouterr()
+    assert cli.main(args + ["--sim-set", "peg_depth=0.012"]) == 2
+    assert "sim={'peg_depth': 0.01}" in capsys.readouterr().err
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 1
+
+
 def test_user_errors_exit_2_with_one_sentence(dataset, trained, tmp_path, capsys):
     run, _ = trained
     ckpt = str(run / "last.pt")
@@ -113,6 +126,12 @@ def test_user_errors_exit_2_with_one_sentence(dataset, trained, tmp_path, capsys
         (["collect", "--tasks", "peg", "--episodes", "1", "--sim-set", "peg_clearance=-1", "--out", str(tmp_path / "o")],
          "peg_clearance"),
         (["experts", "--sim-set", "chip_break_ratio=[0.5,2]"], "chip_break_ratio"),
+        (["eval", "--ckpt", ckpt, "--tasks", "peg", "--sim-set", "peg_dept=0.01", "--out", str(tmp_path / "o")],
+         "peg_dept"),
+        (["eval", "--ckpt", ckpt, "--tasks", "peg", "--sim-set", "peg_depth=-1", "--out", str(tmp_path / "o")],
+         "peg_depth"),
+        (["eval", "--ckpt", ckpt, "--env", "real", "--sim-set", "pose_scale=0", "--out", str(tmp_path / "o")],
+         "--sim-set"),
         # numbers out of range: zero, negative, NaN, huge; each refused before anything is written
         (["train", "--data", str(dataset), "--out", str(tmp_path / "o"), "--config", str(SMOKE), "--stop-at", "0"],
          "--stop-at"),

@@ -501,6 +501,41 @@ def test_oracle_detours_are_executed_but_labelled_with_the_path():
         env.close()
 
 
+def test_peg_teachers_last_approach_detours_sideways_by_mm_and_is_back_before_contact():
+    """The fine DART detour of the peg's last approach: x-y only, within FINE_SIZE, labelled with the path,
+    over before the pads feel anything; none without detours."""
+    env = sim.Env("peg", render=False, config=sim.SimConfig(pose_scale=0.0))
+    lo, hi = tasks.Expert.FINE_SIZE
+    try:
+        found = 0
+        for seed in range(8):  # a fine detour in about half of the episodes
+            obs, _ = env.reset(seed=seed)
+            ex = tasks.Expert(env, "tactile")
+            sizes, touched_during = [], False
+            for _ in range(env.max_steps):
+                a = ex.act(obs)
+                if ex.offset.any() and ex.offset[2] == 0:  # free-space detours always rise a little
+                    sizes.append(np.linalg.norm(ex.offset))
+                    assert not np.array_equal(a, ex.label)
+                    touched_during |= tasks._contact_force(env.task.cid, env.task.peg, env.task.block) > 0
+                obs, _, term, trunc, _ = env.step(a)
+                if term or trunc:
+                    break
+            if sizes:
+                found += 1
+                assert max(sizes) <= hi + 1e-9 and max(sizes) >= 0.8 * lo, (seed, max(sizes))
+                assert not touched_during
+        assert found >= 2, f"only {found} fine detours in 8 peg episodes"
+        obs, _ = env.reset(seed=0)
+        ex = tasks.Expert(env, "tactile", detours=False)
+        for _ in range(200):
+            a = ex.act(obs)
+            assert not ex.offset.any()
+            obs, *_ = env.step(a)
+    finally:
+        env.close()
+
+
 # -- failure reasons ---------------------------------------------------------------------------
 @pytest.mark.parametrize("task, why", [("peg", "peg missed the hole"), ("chip", "chip not picked up"),
                                        ("cap", "cap still threaded"), ("wipe", "strip not wiped")])
