@@ -536,6 +536,28 @@ def test_peg_teachers_last_approach_detours_sideways_by_mm_and_is_back_before_co
         env.close()
 
 
+@pytest.mark.parametrize("clearance_x", [0.0005, 0.003])
+def test_peg_hole_is_as_wide_as_its_clearances_along_each_axis(clearance_x):
+    """Rays cast down beside the true hole's axis reach its floor just inside peg_clearance_x (x) and
+    peg_clearance (y) and meet the chamfer just outside them."""
+    cfg = sim.SimConfig(pose_scale=0.0, peg_clearance_x=clearance_x)
+    env = sim.Env("peg", render=False, config=cfg)
+    try:
+        env.reset(seed=1)
+        t = env.task
+        for axis, c in ((0, clearance_x), (1, cfg.peg_clearance)):
+            for sign in (1.0, -1.0):
+                for extra, deep in ((-0.0002, True), (0.0004, False)):
+                    xy = t.true_xy.copy()
+                    xy[axis] += sign * (t.PEG_HALF[0] + c + extra)
+                    hit = pb.rayTest((*xy, 0.06), (*xy, -0.01), physicsClientId=t.cid)[0]
+                    assert hit[0] == t.block, (axis, sign, extra)
+                    z = hit[3][2]
+                    assert (z < 0.006) if deep else (0.02 < z < t.Z_TOP), (axis, sign, extra, z)
+    finally:
+        env.close()
+
+
 # -- failure reasons ---------------------------------------------------------------------------
 @pytest.mark.parametrize("task, why", [("peg", "peg missed the hole"), ("chip", "chip not picked up"),
                                        ("cap", "cap still threaded"), ("wipe", "strip not wiped")])
