@@ -115,8 +115,8 @@ class SimConfig:
     # peg
     peg_offset_range: tuple[float, float] = (0.0015, 0.004)  # m, |hidden hole offset|: > clearance, < chamfer
     peg_clearance: float = 0.0005  # m per side; tight fit, so a visible-pose insertion jams
-    peg_clearance_x: float = 0.0005  # m per side across the closing axis (world x), where no offset is hidden:
-    #   a slot wider along x forgives a policy's aim there and leaves the touch-decided y fit as it is
+    peg_clearance_x: float = 0.0005  # m per side across the closing axis (world x), where no offset is hidden;
+    #   widening it leaves the touch-decided fit along y as it is (the chamfer already forgives ~3 mm of x aim)
     peg_chamfer: float = 0.005  # m, 45 deg chamfer width; catches the peg for every hidden offset
     peg_depth: float = 0.015  # m of insertion counted as success
     # chip

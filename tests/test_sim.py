@@ -502,8 +502,8 @@ def test_oracle_detours_are_executed_but_labelled_with_the_path():
 
 
 def test_peg_teachers_last_approach_detours_sideways_by_mm_and_is_back_before_contact():
-    """The fine DART detour of the peg's last approach: x-y only, within FINE_SIZE, labelled with the path,
-    over before the pads feel anything; none without detours."""
+    """The fine DART detour of the peg's last approach: x-y only, within FINE_SIZE, executed but not
+    recorded, over before the peg touches the block; none without detours."""
     env = sim.Env("peg", render=False, config=sim.SimConfig(pose_scale=0.0))
     lo, hi = tasks.Expert.FINE_SIZE
     try:
