@@ -20,6 +20,7 @@ This is the only file that parses command-line arguments.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -193,8 +194,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
     if args.task and args.tasks and args.tasks.split(",") != [args.task]:
         raise UserError("pass either --tasks or --task, not both.")
     tasks = parse_names(args.task or args.tasks or "all", TASKS, "task")
-    if args.env == "real" and args.sim_set:
-        raise UserError("--sim-set only applies to the simulator; drop it with --env real.")
+    sim_config = _sim_overrides(args.sim_set, args.env)
     if args.env == "real":
         try:
             import robot
@@ -208,7 +208,6 @@ def cmd_collect(args: argparse.Namespace) -> int:
         meta = data.index_folder(args.out, env="real", fps=cfg.control_hz)
         print(f"{len(meta['episodes'])} successful demonstrations indexed in {args.out}/{data.META_NAME}")
         return 0
-    sim_config = _sim_overrides(args.sim_set)
     summary = collect.collect(tasks, args.episodes, args.out, workers=args.workers, seed=args.seed,
                               condition=args.condition, image_size=args.image_size, progress=not args.no_progress,
                               sim_config=sim_config or None, expert=args.expert)
@@ -261,9 +260,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.env == "sim" and args.condition not in CONDITIONS:
         raise UserError(f"unknown condition '{args.condition}'; choose from {', '.join(CONDITIONS)}.")
 
-    if args.env == "real" and args.sim_set:
-        raise UserError("--sim-set only applies to the simulator; drop it with --env real.")
-    sim_config = _sim_overrides(args.sim_set)
+    sim_config = _sim_overrides(args.sim_set, args.env)
     out = args.out or str(Path(args.ckpt).parent / f"eval_{args.condition}")
     make_env = None
     if args.env == "real":
@@ -276,9 +273,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         size = foretac.checkpoint_config(ck).model.image_size
         rcfg = dataclasses.replace(robot.load_robot_config(args.robot), image_size=(size, size))  # the model's size
         grip_state = bool(evaluate.trained_sim_settings(ck).get("grip_command_state", False))  # as in training
-
-        def make_env(task: str):
-            return robot.RealEnv(rcfg, task=task, dry_run=args.dry_run, yes=args.yes, grip_command_state=grip_state)
+        make_env = functools.partial(robot.RealEnv, rcfg, dry_run=args.dry_run, yes=args.yes,
+                                     grip_command_state=grip_state)  # make_env(task)
     res = evaluate.evaluate(args.ckpt, tasks, args.trials, out, condition=args.condition,
                             seed=args.seed, record_dir=args.record, device=args.device, replan=args.replan,
                             ensemble=args.ensemble, noise=args.noise, ensemble_dims=args.ensemble_dims,
@@ -381,8 +377,10 @@ def add_sim_commands(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_experts)
 
 
-def _sim_overrides(items: list[str]) -> dict:
-    """--sim-set KEY=VALUE items -> {field: value} of sim.SimConfig (checked by sim.config_from)."""
+def _sim_overrides(items: list[str], env: str = "sim") -> dict:
+    """--sim-set KEY=VALUE items -> {field: value} of sim.SimConfig (checked by sim.config_from); none with --env real."""
+    if env == "real" and items:
+        raise UserError("--sim-set only applies to the simulator; drop it with --env real.")
     sim_config = {}
     for item in items:
         if "=" not in item:
