@@ -43,9 +43,7 @@ Design choices
   point, turned into joint targets by `kinematics.ur_ik`. Every controller adds 0.5-0.8 s free-space
   detours of 1-2.5 cm that it returns from (`detours`; executed, but recorded as the unperturbed path,
   as in DART, so demonstrations show recoveries and never the detour itself); the peg's last approach
-  above the block may also veer 2-6 mm sideways and come back before contact, and half of the chips are
-  set down onto the tray's floor (0-5 mm past meeting it) before the gripper opens instead of being
-  released 4 mm above it (executed and recorded: a second way to place, not a detour). `oracle` reads the
+  above the block may also veer 2-6 mm sideways and come back before contact. `oracle` reads the
   hidden variable; `nominal` assumes the nominal value (hole where drawn, 80 g chip, 3/4 turn, 1000 N/m board);
   `tactile` gets it from the pads: slides the peg toward the weaker pad while the chamfer pushes, raises
   the grip 1.5x each time a 12 mm lift test shows slip, turns the cap a quarter at a time and tests
@@ -572,10 +570,6 @@ class Expert:
     PERTURB_P, PERTURB_SIZE = 0.5, (0.01, 0.025)  # chance per free-space move, size (m) of a detour
     FINE_P, FINE_SIZE = 0.5, (0.002, 0.006)  # chance per final approach, size (m) of its sideways detour: the
     #   few mm by which a learned policy arrives beside the peg's hole, which the free-space detours never show
-    SET_DOWN_P, SET_DOWN_DEPTH = 0.5, (0.004, 0.009)  # chance per chip episode, depth (m) below the release
-    #   height to which the chip is lowered into the tray before opening: 0-5 mm past meeting the floor, where
-    #   the chip slides up between the pads as in a slip test, and where a learned policy arriving a few mm
-    #   low squeezed until the chip broke instead of opening
 
     def __init__(self, env: Env, mode: str, detours: bool = True):
         if mode not in MODES:
@@ -755,10 +749,7 @@ class Expert:
             yield from self._move(self.tcp, 0.1, grip=self._grip_for(half[1], force))
         yield from self._move((cx, cy, 0.08), 0.08)
         yield from self._move((tx, ty, 0.08), 0.12)
-        low = 0.0  # the release happens 4 mm above the tray's floor, or (set-down) after the chip has met it
-        if self.detours and self.rng.random() < self.SET_DOWN_P:
-            low = float(self.rng.uniform(*self.SET_DOWN_DEPTH))
-        yield from self._move((tx, ty, t.FLOOR + 0.004 + z_grasp - low), 0.06)
+        yield from self._move((tx, ty, t.FLOOR + 0.004 + z_grasp), 0.06)
         yield from self._move(self.tcp, 0.1, grip=g_open)
         yield from self._hold(5)
         yield from self._move((tx, ty, 0.10), 0.1)

@@ -536,47 +536,6 @@ def test_peg_teachers_last_approach_detours_sideways_by_mm_and_is_back_before_co
         env.close()
 
 
-def _chip_gap_at_release(env, seed: int, detours: bool) -> tuple[float, bool]:
-    """Run the chip's `tactile` teacher; the chip's bottom above the tray floor (m) when the gripper first
-    opens, and whether the episode succeeded. Asserts that every recorded action outside a DART detour is
-    the executed one."""
-    obs, _ = env.reset(seed=seed)
-    ex, t = tasks.Expert(env, "tactile", detours=detours), env.task
-    gap, prev = None, None
-    for _ in range(env.max_steps):
-        a = ex.act(obs)
-        assert ex.offset.any() or np.array_equal(a, ex.label)
-        if gap is None and prev is not None and a[6] < prev - 1e-6:  # the first opening is the release
-            gap = pb.getBasePositionAndOrientation(t.chip, physicsClientId=t.cid)[0][2] - t.FLOOR - t.CHIP_HALF[2]
-        prev = a[6]
-        obs, _, term, trunc, info = env.step(a)
-        if term or trunc:
-            break
-    assert gap is not None, f"seed {seed}: the teacher never opened the gripper"
-    return gap, bool(info["success"])
-
-
-def test_chip_teacher_sometimes_sets_the_chip_down_on_the_tray_floor_before_opening():
-    """The set-down (`Expert.SET_DOWN_*`): with detours the teacher lowers the chip onto the tray's floor before
-    opening in some episodes, executed and recorded; the others are the same as without detours, where it
-    opens above the floor. The teacher places the chip either way."""
-    env = sim.Env("chip", render=False, config=sim.SimConfig(pose_scale=0.0))
-    try:
-        set_down = 0
-        for seed in (0, 1, 2, 3, 6):
-            high, ok_high = _chip_gap_at_release(env, seed, detours=False)
-            low, ok_low = _chip_gap_at_release(env, seed, detours=True)
-            assert ok_high and ok_low, seed
-            assert low <= high + 1e-4, (seed, low, high)
-            if low < 5e-4 and high > 1e-3:  # on the floor only because of the set-down
-                set_down += 1
-            else:
-                assert abs(low - high) < 1e-6, (seed, low, high)
-        assert set_down >= 1, "no set-down in five chip episodes"
-    finally:
-        env.close()
-
-
 @pytest.mark.parametrize("clearance_x", [0.0005, 0.003])
 def test_peg_hole_is_as_wide_as_its_clearances_along_each_axis(clearance_x):
     """Rays cast down beside the true hole's axis reach its floor just inside peg_clearance_x (x) and
