@@ -242,11 +242,11 @@ class PegTask(Task):
         delta = float(rng.choice([-1.0, 1.0]) * rng.uniform(*cfg.peg_offset_range))
         self.hidden = {"hole_offset_y": delta}
         self.visible = {"hole_xy": np.array([xh, yh]), "z_top": self.Z_TOP}
-        c, out, zt = cfg.peg_chamfer, 0.045, self.Z_TOP
+        c, out, zt, opening = cfg.peg_chamfer, 0.045, self.Z_TOP, self._opening()
         boxes = [((out, out, 0.0025), (0, 0, 0.0025), (0, 0, 0, 1))]  # floor, hole 25 mm deep
         L, T = c * math.sqrt(2), 0.004
         for axis in (0, 1):  # walls normal to x (axis 0) and to y (axis 1)
-            h = self._opening()[axis]
+            h = opening[axis]
             for s in (1.0, -1.0):
                 def vec(n, t, z):  # (normal, tangential, z) -> xyz for this wall
                     return (n, t, z) if axis == 0 else (t, n, z)
@@ -268,12 +268,15 @@ class PegTask(Task):
 
     def success(self):
         p = _pos(self.cid, self.peg)
-        inside = np.all(np.abs(p[:2] - self.true_xy) < self._opening() + 0.002)
-        return bool(inside and p[2] - self.PEG_HALF[2] <= self.Z_TOP - self.cfg.peg_depth)
+        return bool(self._over_hole(p) and p[2] - self.PEG_HALF[2] <= self.Z_TOP - self.cfg.peg_depth)
 
     def _opening(self) -> np.ndarray:
         """Half widths (m) of the hole's straight part along world x and y [2]."""
         return self.PEG_HALF[0] + np.array([self.cfg.peg_clearance_x, self.cfg.peg_clearance])
+
+    def _over_hole(self, p: np.ndarray) -> bool:
+        """Whether the peg's centre `p` [3] lies over the true hole's opening (2 mm of slack)."""
+        return bool(np.all(np.abs(p[:2] - self.true_xy) < self._opening() + 0.002))
 
     def hidden_feature(self):
         return self.hidden["hole_offset_y"] / self.cfg.peg_offset_range[1]
@@ -284,8 +287,7 @@ class PegTask(Task):
         p = _pos(self.cid, self.peg)
         if not self._held(self.peg):
             return "peg dropped"
-        over = np.all(np.abs(p[:2] - self.true_xy) < self._opening() + 0.002)
-        return "peg jammed in the hole" if over else "peg missed the hole"
+        return "peg jammed in the hole" if self._over_hole(p) else "peg missed the hole"
 
     def keep_out(self):
         (sx, sy), (hx, hy), (tx, ty) = self.start_tcp[:2], self.visible["hole_xy"], self.true_xy
