@@ -572,6 +572,9 @@ class Expert:
     PERTURB_P, PERTURB_SIZE = 0.5, (0.01, 0.025)  # chance per free-space move, size (m) of a detour
     FINE_P, FINE_SIZE = 0.5, (0.002, 0.006)  # chance per final approach, size (m) of its sideways detour: the
     #   few mm by which a learned policy arrives beside the peg's hole, which the free-space detours never show
+    CHIP_RELEASE_Z = 0.012  # m, fingertips above the tray floor where the chip teacher opens: a policy that
+    #   descends a few mm further still opens above the floor instead of pressing the chip onto it (the chip
+    #   then slides up the pads as in a failed slip test, and a policy answers with a squeeze)
 
     def __init__(self, env: Env, mode: str, detours: bool = True):
         if mode not in MODES:
@@ -751,7 +754,7 @@ class Expert:
             yield from self._move(self.tcp, 0.1, grip=self._grip_for(half[1], force))
         yield from self._move((cx, cy, 0.08), 0.08)
         yield from self._move((tx, ty, 0.08), 0.12)
-        yield from self._move((tx, ty, t.FLOOR + 0.004 + z_grasp), 0.06)
+        yield from self._move((tx, ty, t.FLOOR + self.CHIP_RELEASE_Z + z_grasp), 0.06)
         yield from self._move(self.tcp, 0.1, grip=g_open)
         yield from self._hold(5)
         yield from self._move((tx, ty, 0.10), 0.1)

@@ -536,6 +536,38 @@ def test_peg_teachers_last_approach_detours_sideways_by_mm_and_is_back_before_co
         env.close()
 
 
+@pytest.mark.parametrize("mode", ["tactile", "oracle"])
+def test_chip_teacher_opens_with_the_chip_above_the_tray_floor(mode):
+    """The chip teacher opens over the tray while the chip still hangs clear of its floor (by about
+    CHIP_RELEASE_Z less the chip's creep in the grasp), so a demonstration never shows a chip pressed onto
+    the floor before the release; the chip then lands in the tray and the episode succeeds."""
+    env = sim.Env("chip", render=False, config=sim.SimConfig(pose_scale=0.0))
+    try:
+        for seed in (0, 1):
+            obs, _ = env.reset(seed=seed)
+            t = env.task
+            ex = tasks.Expert(env, mode, detours=False)
+            prev, lifted, gap = None, False, None
+            for _ in range(env.max_steps):
+                a = ex.act(obs)
+                p = np.array(pb.getBasePositionAndOrientation(t.chip, physicsClientId=t.cid)[0])
+                bottom = p[2] - t.CHIP_HALF[2] - t.FLOOR  # m, chip's underside above the tray floor
+                over_tray = np.all(np.abs(p[:2] - t.visible["tray_xy"]) < t.TRAY_INNER)
+                lifted |= bottom > 0.03
+                if gap is None and lifted and over_tray and prev is not None and a[-1] < prev - 0.02:
+                    gap = bottom  # the first step of the opening
+                    assert tasks._contact_force(t.cid, t.chip, t.tray) == 0, (mode, seed)
+                prev = a[-1]
+                obs, _, term, trunc, info = env.step(a)
+                if term or trunc:
+                    break
+            assert gap is not None, f"{mode} seed {seed}: the teacher never opened over the tray"
+            assert 0.004 < gap <= tasks.Expert.CHIP_RELEASE_Z, (mode, seed, gap)
+            assert info["success"], (mode, seed, info["failure"])
+    finally:
+        env.close()
+
+
 @pytest.mark.parametrize("clearance_x", [0.0005, 0.003])
 def test_peg_hole_is_as_wide_as_its_clearances_along_each_axis(clearance_x):
     """Rays cast down beside the true hole's axis reach its floor just inside peg_clearance_x (x) and
