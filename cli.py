@@ -65,6 +65,10 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--expert", default="tactile",
                    help="sim teacher: tactile (decides from what the policy observes), oracle (reads the hidden "
                         "variable) or nominal (assumes its nominal value) (default: %(default)s)")
+    p.add_argument("--tail", type=int, default=0,
+                   help="sim: record this many more steps of the teacher past each success, so that the last "
+                        "frames' action chunks are whole (a chip demonstration otherwise ends one step into its "
+                        "release) (default: %(default)s)")
     p.add_argument("--env", choices=("sim", "real"), default="sim", help="a simulator expert, or a person on the real cell")
     p.add_argument("--robot", default="configs/robot.yaml", help="robot config for --env real")
     p.add_argument("--mode", choices=("freedrive", "external"), default="freedrive",
@@ -195,6 +199,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
         raise UserError("pass either --tasks or --task, not both.")
     tasks = parse_names(args.task or args.tasks or "all", TASKS, "task")
     sim_config = _sim_overrides(args.sim_set, args.env)
+    if args.env == "real" and args.tail:
+        raise UserError("--tail only applies to the simulator's teacher; drop it with --env real.")
     if args.env == "real":
         try:
             import robot
@@ -210,7 +216,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         return 0
     summary = collect.collect(tasks, args.episodes, args.out, workers=args.workers, seed=args.seed,
                               condition=args.condition, image_size=args.image_size, progress=not args.no_progress,
-                              sim_config=sim_config or None, expert=args.expert)
+                              sim_config=sim_config or None, expert=args.expert, tail=args.tail)
     print(format_table(["task", "episodes", "attempts", "expert"],
                        [[task, r["episodes"], r["attempts"], f"{r['success_rate']:.0%}"] for task, r in summary["tasks"].items()]))
     print(f"{summary['successes_run']} new episodes in {summary['seconds']:.0f} s "

@@ -11,6 +11,10 @@ Design choices:
   of j and never more than the episodes still missing, so the kept episodes are the first successful
   attempts whatever the number of workers. Failed attempts go to `attempts.jsonl` and are not
   retried on resume.
+- `tail` > 0 records that many more steps of the teacher past a success (it ends the episode in sim), so
+  that the chunks of the last frames are whole: without it a chip demonstration holds one step of the
+  release, the step after which the chip touches nothing, and every chunk step past the end is masked out
+  of the loss. A tail is cut before any step that fails the task.
 - meta.json is written first with `finished: false` and the collect settings, so an interrupted run
   is resumed only with the same settings; the episodes already on disk count.
 - workers > 1 are spawned processes (no fork: a forked pybullet parent is not safe to copy), each
@@ -39,6 +43,7 @@ from data import (ARRAY_KEYS, FORMAT_VERSION, FPS, META_NAME, check_format_versi
 ATTEMPTS_NAME = "attempts.jsonl"  # one line per finished collect attempt, appended as it goes
 ATTEMPTS_PER_TASK = 100_000  # seed block of one task; also the upper bound on attempts per task
 MAX_IMAGE_SIZE = 256  # px: 600 steps x 2 cameras x 256² RGB = 236 MB held per episode and worker
+MAX_TAIL = 100  # steps past a success that `collect --tail` may record: five chunks
 MAX_SEED = 1000  # `collect --seed` below it keeps every attempt seed below 10⁹, where evaluation seeds start
 
 
@@ -57,15 +62,17 @@ def attempt_seed(seed: int, task: str, attempt: int) -> int:
     return seed * 10 * ATTEMPTS_PER_TASK + TASKS.index(task) * ATTEMPTS_PER_TASK + attempt
 
 
-def record_attempt(env: Any, expert: Any, task: str, seed: int, teacher: str) -> dict:
+def record_attempt(env: Any, expert: Any, task: str, seed: int, teacher: str, tail: int = 0) -> dict:
     """Roll the expert out once from `seed`; the episode pairs the observation at t with the expert's action
     at t: the one applied, or its `label` where the expert records another (its DART detours).
-    `teacher` names the expert in the episode file."""
+    `teacher` names the expert in the episode file; after a success, `tail` more steps are recorded
+    (module docstring), up to the first step that fails the task."""
     obs, info = env.reset(seed=seed)
     expert.reset()
     instruction = str(obs["instruction"])
     frames: dict[str, list[np.ndarray]] = {k: [] for k in ARRAY_KEYS}
-    for _ in range(env.max_steps):
+
+    def step(obs: dict) -> tuple:
         action = np.asarray(expert.act(obs), dtype=np.float32)  # [A], executed
         label = np.asarray(getattr(expert, "label", action), dtype=np.float32)  # [A], recorded (DART)
         # Copies: an env may hand out the same buffers every step.
@@ -73,18 +80,29 @@ def record_attempt(env: Any, expert: Any, task: str, seed: int, teacher: str) ->
         frames["state"].append(np.array(obs["state"], dtype=np.float32))  # [S]
         frames["tactile"].append(np.array(obs["tactile"], dtype=np.float32))  # [F, 7, 4]
         frames["actions"].append(label.copy())
-        obs, _, terminated, truncated, info = env.step(action)
+        return env.step(action)
+
+    for _ in range(env.max_steps):
+        obs, _, terminated, truncated, info = step(obs)
         if terminated or truncated:
             break
-    return make_episode(frames, task=task, instruction=instruction, seed=seed,
-                        success=bool(info.get("success", False)), env="sim", expert=teacher)
+    success = bool(info.get("success", False))
+    for _ in range(tail if success else 0):
+        obs, *_, after = step(obs)
+        if after.get("failed"):  # the tail shows only what keeps the task done
+            for k in ARRAY_KEYS:
+                frames[k].pop()
+            break
+    return make_episode(frames, task=task, instruction=instruction, seed=seed, success=success, env="sim",
+                        expert=teacher)
 
 
 class _AttemptRunner:
     """Runs attempts in one process, keeping the env of the current task (closed when the task changes)."""
 
-    def __init__(self, factory: Callable, condition: str, image_size: int, out: Path, teacher: str):
+    def __init__(self, factory: Callable, condition: str, image_size: int, out: Path, teacher: str, tail: int = 0):
         self.factory, self.condition, self.image_size, self.out, self.teacher = factory, condition, image_size, out, teacher
+        self.tail = tail
         self.task, self.env, self.expert = None, None, None
 
     def run(self, job: tuple[str, int, int]) -> dict:
@@ -93,7 +111,7 @@ class _AttemptRunner:
             self.close()
             self.env, self.expert = self.factory(task, self.condition, self.image_size)
             self.task = task
-        ep = record_attempt(self.env, self.expert, task, seed, self.teacher)
+        ep = record_attempt(self.env, self.expert, task, seed, self.teacher, self.tail)
         name = None
         if ep["success"]:
             name = episode_name(task, seed)
@@ -139,7 +157,8 @@ def _read_attempt_log(path: Path) -> list[dict]:
 def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers: int = 1, seed: int = 0,
             condition: str = "normal", image_size: int = 64, progress: bool = True,
             env_factory: Callable[[str, str, int], tuple[Any, Any]] = sim.env_and_expert,
-            max_attempts_factor: int = 3, sim_config: dict | None = None, expert: str = "tactile") -> dict:
+            max_attempts_factor: int = 3, sim_config: dict | None = None, expert: str = "tactile",
+            tail: int = 0) -> dict:
     """Record `episodes` successful demonstrations of `expert` (tasks.MODES) for each task into `out`
     and write meta.json.
 
@@ -148,6 +167,7 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
     short ends in a UserError after meta.json is written. `env_factory(task, condition, image_size)`
     returns `(env, expert)`; it must be importable by name (it is sent to spawned workers).
     `sim_config` overrides `sim.SimConfig` fields for the default factory (e.g. {"pose_scale": 0.0}).
+    `tail` steps of the teacher are recorded past each success (module docstring).
     Returns a summary: per task episodes / attempts / expert success rate, and the timing.
     """
     tasks = list(dict.fromkeys(tasks))
@@ -157,6 +177,8 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
         attempt_seed(seed, task, 0)  # unknown task / bad seed -> UserError
     if episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {episodes}.")
+    if not isinstance(tail, int) or not 0 <= tail <= MAX_TAIL:
+        raise UserError(f"--tail must be a whole number of steps in 0..{MAX_TAIL} (a chunk is 20), got {tail!r}.")
     cores = usable_cores()
     if not 1 <= workers <= max(2, cores):
         raise UserError(f"--workers must lie in 1..{max(2, cores)} on this machine ({cores} CPU cores), got {workers}: "
@@ -193,6 +215,8 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
     settings = {"env": "sim", "seed": seed, "condition": condition, "image_size": image_size, "expert": expert}
     if sim_changed:  # recorded only when some field differs from the defaults
         settings["sim"] = sim_changed
+    if tail:  # recorded only when set, so that folders collected without one resume as before
+        settings["tail"] = tail
     old = _read_meta_raw(out)
     if old is not None:
         check_format_version(old.get("format_version"), out / META_NAME)
@@ -232,7 +256,7 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
     n_run = n_ok = 0
     env_config = old.get("sim_config") if old else None
     t0 = time.perf_counter()
-    args = (env_factory, condition, image_size, out, expert)
+    args = (env_factory, condition, image_size, out, expert, tail)
     pool = None  # started at the first attempt: a finished run starts nothing
     try:
         pending = 0

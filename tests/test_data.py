@@ -363,6 +363,38 @@ def test_collect_resumes_without_redoing_episodes(tmp_path):
     assert more["attempts_run"] == 2 and len(data.read_metadata(out)["episodes"]) == 8
 
 
+def test_tail_records_the_chip_teachers_whole_release_past_the_success():
+    """Without a tail a chip demonstration ends one step into the release (the chip then touches nothing);
+    with one, the same episode goes on, identical up to there, and shows the gripper opening further."""
+    import sim
+    import tasks
+    env = sim.Env("chip", image_size=IMG, config=sim.SimConfig(pose_scale=0.0))
+    try:
+        short = collect.record_attempt(env, tasks.Expert(env, "tactile"), "chip", 3, "tactile")
+        long = collect.record_attempt(env, tasks.Expert(env, "tactile"), "chip", 3, "tactile", tail=12)
+    finally:
+        env.close()
+    n = len(short["actions"])
+    assert short["success"] and long["success"] and len(long["actions"]) == n + 12
+    assert all(np.array_equal(short[k], long[k][:n]) for k in data.ARRAY_KEYS)
+    grip = long["actions"][:, -1]  # [T]
+    assert grip[n - 1] < grip[n - 2] - 0.1  # the last step without a tail: the first step of the opening
+    assert grip[n:].min() < grip[n - 1] - 0.1  # the tail: the rest of it
+
+
+def test_collect_records_the_tail_and_resumes_only_with_the_same(tmp_path):
+    out = tmp_path / "demos"
+    run_collect(out, episodes=1, tail=4)
+    assert data.read_metadata(out)["settings"]["tail"] == 4
+    assert run_collect(out, episodes=1, tail=4)["attempts_run"] == 0
+    with pytest.raises(UserError, match="tail=4"):
+        run_collect(out, episodes=1)
+    for bad in (-1, 101, 2.5):
+        with pytest.raises(UserError, match="--tail"):
+            run_collect(tmp_path / "other", episodes=1, tail=bad)
+    assert not (tmp_path / "other").exists()
+
+
 class CrashingEnv(FakeEnv):
     def reset(self, seed: int):
         if seed == 2:
