@@ -382,6 +382,19 @@ def test_tail_records_the_chip_teachers_whole_release_past_the_success():
     assert grip[n:].min() < grip[n - 1] - 0.1  # the tail: the rest of it
 
 
+class FailingTailEnv(FakeEnv):
+    def step(self, action):
+        obs, r, done, trunc, info = super().step(action)
+        return obs, r, done, trunc, {**info, "failed": self.t == self.length + 3}  # the 3rd step past the end
+
+
+def test_tail_stops_before_the_step_that_fails_the_task():
+    env = FailingTailEnv("peg")
+    ep = collect.record_attempt(env, FakeExpert(env), "peg", 0, "fake", tail=10)
+    assert ep["success"] and len(ep["actions"]) == env.length + 2  # tail steps 1 and 2; the 3rd failed
+    assert len(collect.record_attempt(env, FakeExpert(env), "peg", 0, "fake")["actions"]) == env.length
+
+
 def test_collect_records_the_tail_and_resumes_only_with_the_same(tmp_path):
     out = tmp_path / "demos"
     run_collect(out, episodes=1, tail=4)
