@@ -348,10 +348,13 @@ class ChipTask(Task):
         if self.broken:
             return False
         p = _pos(self.cid, self.chip)
-        t = self.visible["tray_xy"]
-        inside = abs(p[0] - t[0]) < self.TRAY_INNER[0] and abs(p[1] - t[1]) < self.TRAY_INNER[1]
         touching = _contact_force(self.cid, self.env.robot, self.chip) > 0
-        return bool(inside and p[2] < self.FLOOR + 0.02 and not touching)
+        return bool(self._in_tray(p) and p[2] < self.FLOOR + 0.02 and not touching)
+
+    def _in_tray(self, p: np.ndarray) -> bool:
+        """Whether the chip's centre `p` [3] lies within the tray's inner walls (in x and y)."""
+        t = self.visible["tray_xy"]
+        return bool(abs(p[0] - t[0]) < self.TRAY_INNER[0] and abs(p[1] - t[1]) < self.TRAY_INNER[1])
 
     def hidden_feature(self):
         return _unit(math.log(self.hidden["mass"]), *np.log(self.cfg.chip_mass_range))
@@ -362,10 +365,8 @@ class ChipTask(Task):
         if self.broken:
             return "chip broken"
         p = _pos(self.cid, self.chip)
-        t = self.visible["tray_xy"]
-        in_tray = abs(p[0] - t[0]) < self.TRAY_INNER[0] and abs(p[1] - t[1]) < self.TRAY_INNER[1]
         if self._held(self.chip):
-            return "chip not released" if in_tray else "chip not placed in time"
+            return "chip not released" if self._in_tray(p) else "chip not placed in time"
         lifted = p[2] > self.CHIP_HALF[2] + 0.005
         near_start = np.linalg.norm(p[:2] - self.visible["chip_xy"]) < 0.02
         return "chip not picked up" if near_start and not lifted else "chip dropped"

@@ -550,11 +550,10 @@ def test_chip_teacher_opens_with_the_chip_above_the_tray_floor(mode):
             prev, lifted, gap = None, False, None
             for _ in range(env.max_steps):
                 a = ex.act(obs)
-                p = np.array(pb.getBasePositionAndOrientation(t.chip, physicsClientId=t.cid)[0])
+                p = tasks._pos(t.cid, t.chip)  # [3]
                 bottom = p[2] - t.CHIP_HALF[2] - t.FLOOR  # m, chip's underside above the tray floor
-                over_tray = np.all(np.abs(p[:2] - t.visible["tray_xy"]) < t.TRAY_INNER)
                 lifted |= bottom > 0.03
-                if gap is None and lifted and over_tray and prev is not None and a[-1] < prev - 0.02:
+                if gap is None and lifted and t._in_tray(p) and prev is not None and a[-1] < prev - 0.02:
                     gap = bottom  # the first step of the opening
                     assert tasks._contact_force(t.cid, t.chip, t.tray) == 0, (mode, seed)
                 prev = a[-1]
