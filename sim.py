@@ -13,9 +13,10 @@ Design choices
   and the 180 deg/s speed limit.
 - **Gripper.** Two prismatic fingers coupled by a gear constraint (ratio -1) so they stay symmetric like the
   2F-85 linkage; 85 mm stroke. The drive is a position command with a force cap that behaves like a spring:
-  each control step the finger motor's force limit is set to `2 * grip_stiffness * |target - position|`
-  (capped), so a target 1 mm past the contact point squeezes each pad with ~1 N and a target 10 mm past it
-  with ~10 N, as on the real gripper, while the motor stays an implicit (stable) constraint.
+  each control step the finger motor's force limit is set to twice `SimConfig.grip_force(|target - position|)`
+  (capped): by default `grip_stiffness * |target - position|`, so a target 1 mm past the contact point
+  squeezes each pad with ~1 N and a target 10 mm past it with ~10 N, while the motor stays an implicit
+  (stable) constraint. `grip_spring_scale` bends that line (see `SimConfig.grip_force`).
 - **Tactile pads** (TSF-85-like, 22 x 37.5 mm, 7 rows along the finger x 4 columns across it, row 0 at the
   palm end, row 6 at the fingertip, column 0 at the finger's -x side). Reading = normal force per taxel /
   full-scale force (2 N), clipped to [0, 1]. The pad's total normal force is PyBullet's contact force on the
@@ -87,6 +88,12 @@ class SimConfig:
     # gripper (Robotiq 2F-85-like)
     stroke: float = 0.085  # m, 2F-85 full opening
     grip_stiffness: float = 1000.0  # N/m per finger: 1 N per pad for each mm the target lies past contact
+    grip_spring_scale: float = 0.0  # m, lambda of the drive's spring (`grip_force`); 0 keeps it linear (k d).
+    #   Above 0 the force grows exponentially with the overshoot d, k d_ref (e^(d/lambda) - 1) / (e^(d_ref/lambda) - 1):
+    #   soft where the light chips are held and stiff near d_ref, so the window between a chip's holding and
+    #   breaking force spans a similar stretch of command for every mass instead of 10x less for the lightest
+    #   (the real 2F-85 squeezes with its set force, not with millimetres of command)
+    grip_spring_ref: float = 0.01  # m, d_ref: the overshoot at which the exponential spring equals the linear one
     grip_force_cap: float = 30.0  # N per pad; well below the 2F-85's 235 N, enough for every task here
     finger_speed: float = 0.05  # m/s per finger (100 mm/s closing), within the 2F-85's 20-150 mm/s
     finger_friction: float = 1.0  # rubber pad on plastic/metal
@@ -107,7 +114,7 @@ class SimConfig:
     #   0 puts each task's objects and start pose at their nominal places, so only the hidden variable changes
     grip_command_state: bool = False  # append the gripper command in force (the last action's, 0..1) to
     #   obs["state"] (S = 8). The fingers stop at a grasped object, so the closure alone does not say how hard
-    #   they squeeze; command minus closure does (the drive is a spring: force per pad = k s/2 (cmd - closure)).
+    #   they squeeze; command minus closure does (the drive is a spring: force per pad = F(s/2 (cmd - closure)), `grip_force`).
     #   A real cell knows the command it sent last (the 2F-85 also echoes it, register PRE).
     privileged_state: bool = False  # a diagnostic, never the task: append the hidden variable, scaled to
     #   [-1, 1] (`Task.hidden_feature`), to obs["state"] (last, after the gripper command when that is on),
@@ -142,7 +149,26 @@ class SimConfig:
     # Every number must be finite; positions may have any sign, these may be zero, and every other
     # number (a mass, a length, a rate ...) must be > 0.
     _SIGNED = ("external_eye", "external_target")
-    _MAY_BE_ZERO = ("pose_scale", "tactile_noise", "low_light_noise", "finger_friction")
+    _MAY_BE_ZERO = ("pose_scale", "grip_spring_scale", "tactile_noise", "low_light_noise", "finger_friction")
+
+    def grip_force(self, overshoot: float) -> float:
+        """N per pad that the gripper drive squeezes with when its target lies `overshoot` m (>= 0) past the
+        contact, before the cap `grip_force_cap`: k d (k = grip_stiffness) with grip_spring_scale = 0, else
+        k d_ref (e^(d/lambda) - 1) / (e^(d_ref/lambda) - 1) (lambda = grip_spring_scale, d_ref = grip_spring_ref),
+        which tends to k d as lambda grows. `grip_overshoot` is its inverse."""
+        d, k, lam, d_ref = max(overshoot, 0.0), self.grip_stiffness, self.grip_spring_scale, self.grip_spring_ref
+        return float(k * d if lam == 0 else k * d_ref * math.expm1(d / lam) / math.expm1(d_ref / lam))
+
+    def grip_overshoot(self, force: float) -> float:
+        """m past the contact at which the gripper drive squeezes each pad with `force` N (>= 0): the
+        inverse of `grip_force`."""
+        f, k, lam, d_ref = max(force, 0.0), self.grip_stiffness, self.grip_spring_scale, self.grip_spring_ref
+        return float(f / k if lam == 0 else lam * math.log1p(f * math.expm1(d_ref / lam) / (k * d_ref)))
+
+    def grip_command(self, half_width: float, force: float) -> float:
+        """Gripper command (0 open, 1 closed) that squeezes an object of this half width (m, along the
+        closing axis) with `force` N per pad; above 1 when the stroke cannot reach that force."""
+        return float((self.stroke / 2 - half_width + self.grip_overshoot(force)) / (self.stroke / 2))
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -581,11 +607,11 @@ class Env:
                                      maxVelocity=self.cfg.joint_speed_limit, physicsClientId=self.cid)
 
     def _drive_gripper(self) -> None:
-        """Spring-like drive: force limit 2 k |target - position| (both pads' share), capped."""
+        """Spring-like drive: force limit 2 F(|target - position|) (both pads' share, `grip_force`), capped."""
         cfg = self.cfg
         target = self.grip_cmd * cfg.stroke / 2
         q = pb.getJointState(self.robot, self.finger_links[0], physicsClientId=self.cid)[0]
-        force = min(2 * cfg.grip_force_cap, 2 * cfg.grip_stiffness * abs(target - q) + 0.05)
+        force = min(2 * cfg.grip_force_cap, 2 * cfg.grip_force(abs(target - q)) + 0.05)
         pb.setJointMotorControl2(self.robot, self.finger_links[0], pb.POSITION_CONTROL, targetPosition=target,
                                  force=force, maxVelocity=cfg.finger_speed, physicsClientId=self.cid)
 

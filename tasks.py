@@ -173,6 +173,17 @@ class Task:
         self.failed = False
         self.build(rng)
 
+    HELD_GRIP = 0.95  # start command of a pre-grasped 20 mm object on the linear spring: 7.9 mm past it, 7.9 N per pad
+
+    def _held_grip(self, half_width: float) -> float:
+        """Start command for a pre-grasped object of this half width: `HELD_GRIP` on the linear spring, and
+        on a bent one (`SimConfig.grip_spring_scale`) the command that squeezes it as hard."""
+        cfg = self.cfg
+        if cfg.grip_spring_scale == 0:
+            return self.HELD_GRIP
+        force = cfg.grip_stiffness * (self.HELD_GRIP * cfg.stroke / 2 - (cfg.stroke / 2 - half_width))
+        return cfg.grip_command(half_width, force)
+
     def build(self, rng: np.random.Generator) -> None:
         raise NotImplementedError
 
@@ -234,7 +245,6 @@ class PegTask(Task):
     HIDDEN = ("hole_offset_y", "mm", 1e3)
     PEG_HALF = (0.01, 0.01, 0.03)  # m, 20 x 20 x 60 mm peg
     Z_TOP = 0.03  # m, top of the hole block
-    GRIP = 0.95  # command: 8 mm per finger past the 20 mm peg -> ~8 N per pad
 
     def build(self, rng):
         cfg, cid = self.cfg, self.cid
@@ -264,7 +274,7 @@ class PegTask(Task):
         self.held = (self.peg, 0.015)
         self.true_xy = np.array([xh, yh + delta])
         self.start_tcp = np.array([0.44 + _jitter(rng, cfg, 0.02), -0.10 + _jitter(rng, cfg, 0.02), 0.20])
-        self.start_yaw, self.start_grip = 0.0, self.GRIP
+        self.start_yaw, self.start_grip = 0.0, self._held_grip(self.PEG_HALF[1])
 
     def success(self):
         p = _pos(self.cid, self.peg)
@@ -497,7 +507,7 @@ class WipeTask(Task):
         self.wiped = np.zeros(n, dtype=bool)
         self._f = 0.0
         self.start_tcp = np.array([xc - 0.12 + _jitter(rng, cfg, 0.01), yb - 0.11 + _jitter(rng, cfg, 0.01), 0.16])
-        self.start_yaw, self.start_grip = 0.0, 0.95  # 8 mm per finger past the 20 mm handle: ~8 N per pad
+        self.start_yaw, self.start_grip = 0.0, self._held_grip(self.HANDLE[0][1])
 
     def control(self):
         self._f = 0.0
@@ -690,8 +700,7 @@ class Expert:
 
     def _grip_for(self, half_width: float, force: float) -> float:
         """Gripper command that squeezes an object of this half width with `force` N per pad."""
-        cfg = self.env.cfg
-        return float((cfg.stroke / 2 - half_width + force / cfg.grip_stiffness) / (cfg.stroke / 2))
+        return self.env.cfg.grip_command(half_width, force)
 
     # -- task scripts ----------------------------------------------------------------------
     def _script_peg(self) -> Iterator[np.ndarray]:

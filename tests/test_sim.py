@@ -202,6 +202,50 @@ def test_grasp_lights_both_pads_and_grows_with_squeeze():
     assert abs(totals[1] / 2 * fs - expected) < 0.3 * expected
 
 
+def test_grip_spring_curve_and_its_inverse():
+    """The linear spring is k d; the bent one meets it at d_ref, is softer below and stiffer above, and
+    `grip_overshoot` inverts both; a pre-grasped object is squeezed as hard on either."""
+    lin, bent = sim.SimConfig(), sim.SimConfig(grip_spring_scale=0.004)
+    assert lin.grip_force(0.003) == pytest.approx(3.0) and lin.grip_overshoot(5.0) == pytest.approx(0.005)
+    assert bent.grip_force(bent.grip_spring_ref) == pytest.approx(lin.grip_force(lin.grip_spring_ref))
+    assert bent.grip_force(0.002) < 0.4 * lin.grip_force(0.002) and bent.grip_force(0.012) > 1.3 * lin.grip_force(0.012)
+    assert sim.SimConfig(grip_spring_scale=10.0).grip_force(0.004) == pytest.approx(4.0, rel=1e-3)  # lambda >> d
+    for cfg in (lin, bent):
+        for f in (0.0, 0.3, 1.2, 7.0, 25.0):
+            assert cfg.grip_force(cfg.grip_overshoot(f)) == pytest.approx(f, abs=1e-9)
+    # a light chip (hold 0.43 N, breaks at 2x) has a window of command about three times as wide when bent
+    hold = 1.5 * 0.0289 * 9.81 / (2 * 0.5)
+    width = lambda c: c.grip_command(0.01, 2 * hold) - c.grip_command(0.01, hold)
+    assert width(bent) > 2.5 * width(lin)
+    forces = []
+    for cfg in (lin, bent):
+        env = sim.Env("peg", render=False, config=cfg)
+        try:
+            env.reset(seed=0)
+            forces.append(cfg.grip_force((env.task.start_grip * cfg.stroke / 2) - (cfg.stroke / 2 - 0.01)))
+        finally:
+            env.close()
+    assert env.task.start_grip > 0.95 and forces[1] == pytest.approx(forces[0]) and forces[0] == pytest.approx(7.875)
+
+
+def test_bent_spring_squeezes_the_force_it_promises():
+    """With the exponential spring the pads read what `grip_force` says, within 30 %, at two commands."""
+    cfg = sim.SimConfig(grip_spring_scale=0.004)
+    for grip in (0.85, 0.95):
+        env = sim.Env("peg", render=False, config=cfg)
+        try:
+            env.reset(seed=0)
+            a = hold_action(env)
+            a[6] = grip
+            for _ in range(40):
+                obs, *_ = env.step(a)
+            measured = obs["tactile"].sum() / 2 * cfg.taxel_full_scale
+            expected = cfg.grip_force(grip * cfg.stroke / 2 - (cfg.stroke / 2 - 0.01))
+            assert abs(measured - expected) < 0.3 * expected, (grip, measured, expected)
+        finally:
+            env.close()
+
+
 def test_grasp_near_the_tip_lights_tip_rows_only():
     """The chip is grasped with the fingertips 1.5 mm above the table: only the tip rows touch it."""
     env = sim.Env("chip", render=False)
