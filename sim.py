@@ -17,6 +17,7 @@ Design choices
   (capped): by default `grip_stiffness * |target - position|`, so a target 1 mm past the contact point
   squeezes each pad with ~1 N and a target 10 mm past it with ~10 N, while the motor stays an implicit
   (stable) constraint. `grip_spring_scale` bends that line (see `SimConfig.grip_force`).
+  `grip_spring_scales` draws the spring per episode, so that one command does not always mean one force.
 - **Tactile pads** (TSF-85-like, 22 x 37.5 mm, 7 rows along the finger x 4 columns across it, row 0 at the
   palm end, row 6 at the fingertip, column 0 at the finger's -x side). Reading = normal force per taxel /
   full-scale force (2 N), clipped to [0, 1]. The pad's total normal force is PyBullet's contact force on the
@@ -94,6 +95,9 @@ class SimConfig:
     #   breaking force spans a similar stretch of command for every mass instead of 10x less for the lightest
     #   (the real 2F-85 squeezes with its set force, not with millimetres of command)
     grip_spring_ref: float = 0.01  # m, d_ref: the overshoot at which the exponential spring equals the linear one
+    grip_spring_scales: tuple[float, ...] = ()  # m; when given, every episode draws its grip_spring_scale from
+    #   these (uniformly, from its seed, on a stream of its own so that no other draw of the episode moves):
+    #   a command then means a different force from episode to episode and only the pads say which
     grip_force_cap: float = 30.0  # N per pad; well below the 2F-85's 235 N, enough for every task here
     finger_speed: float = 0.05  # m/s per finger (100 mm/s closing), within the 2F-85's 20-150 mm/s
     finger_friction: float = 1.0  # rubber pad on plastic/metal
@@ -149,7 +153,7 @@ class SimConfig:
     # Every number must be finite; positions may have any sign, these may be zero, and every other
     # number (a mass, a length, a rate ...) must be > 0.
     _SIGNED = ("external_eye", "external_target")
-    _MAY_BE_ZERO = ("pose_scale", "grip_spring_scale", "tactile_noise", "low_light_noise", "finger_friction")
+    _MAY_BE_ZERO = ("pose_scale", "grip_spring_scale", "grip_spring_scales", "tactile_noise", "low_light_noise", "finger_friction")
 
     def grip_force(self, overshoot: float) -> float:
         """N per pad that the gripper drive squeezes with when its target lies `overshoot` m (>= 0) past the
@@ -480,6 +484,7 @@ class Env:
         if tactile_noise is not None:
             cfg = dataclasses.replace(cfg, tactile_noise=float(tactile_noise))
         self.task_name, self.condition, self.image_size, self.render, self.cfg = task, condition, image_size, render, cfg
+        self.base_cfg = cfg  # `cfg` is this episode's cell (`episode_config`), `base_cfg` the one asked for
         self.instruction = INSTRUCTIONS[task]
         self.max_steps = int(cfg.max_steps.get(task, 600))
         self.substeps = cfg.physics_hz // cfg.control_hz
@@ -551,10 +556,23 @@ class Env:
             placed.append((x, y, footprint))
             self.clutter.append(body)
 
+    SPRING_STREAM = 7  # the second word of the seed of `episode_config`'s own Generator
+
+    def episode_config(self, seed: int) -> SimConfig:
+        """The cell of episode `seed`: `base_cfg`, with its `grip_spring_scale` drawn from `grip_spring_scales`
+        when that lists any. The draw has a Generator of its own, so the episode's objects and hidden
+        variable are those of the same seed without the list."""
+        base = self.base_cfg
+        if not base.grip_spring_scales:
+            return base
+        k = int(np.random.default_rng((seed, self.SPRING_STREAM)).integers(len(base.grip_spring_scales)))
+        return dataclasses.replace(base, grip_spring_scale=float(base.grip_spring_scales[k]))
+
     def reset(self, seed: int | None = None) -> tuple[dict, dict]:
         """Rebuild the scene for episode `seed` (everything random comes from one local Generator; None = 0)."""
-        cid, cfg = self.cid, self.cfg
         self.seed = int(seed) if seed is not None else 0
+        self.cfg = self.episode_config(self.seed)
+        cid, cfg = self.cid, self.cfg
         self.rng = np.random.default_rng(self.seed)
         pb.resetSimulation(physicsClientId=cid)
         pb.setPhysicsEngineParameter(fixedTimeStep=1.0 / cfg.physics_hz, numSolverIterations=cfg.solver_iterations,

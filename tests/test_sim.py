@@ -228,6 +228,36 @@ def test_grip_spring_curve_and_its_inverse():
     assert env.task.start_grip > 0.95 and forces[1] == pytest.approx(forces[0]) and forces[0] == pytest.approx(7.875)
 
 
+def test_spring_drawn_per_episode_from_its_seed_moves_nothing_else():
+    """`grip_spring_scales` gives each episode one of its springs, the same one for the same seed, while
+    the objects and the hidden variable stay those of the fixed cell; the drawn spring is the one used."""
+    var = sim.Env("chip", render=False, config=sim.SimConfig(grip_spring_scales=(0.0, 0.004)))
+    fixed = sim.Env("chip", render=False, config=sim.SimConfig())
+    try:
+        drawn = {}
+        for seed in range(12):
+            var.reset(seed=seed)
+            fixed.reset(seed=seed)
+            assert var.task.hidden == fixed.task.hidden and var.task.visible.keys() == fixed.task.visible.keys()
+            assert all(np.allclose(var.task.visible[k], fixed.task.visible[k]) for k in var.task.visible)
+            drawn[seed] = var.cfg.grip_spring_scale
+        assert set(drawn.values()) == {0.0, 0.004} and var.base_cfg.grip_spring_scale == 0.0
+        var.reset(seed=5)
+        assert var.cfg.grip_spring_scale == drawn[5]
+        assert fixed.cfg is fixed.base_cfg  # no list: the cell asked for, untouched
+    finally:
+        var.close()
+        fixed.close()
+    peg = sim.Env("peg", render=False, config=sim.SimConfig(grip_spring_scales=(0.004,)))
+    try:
+        peg.reset(seed=0)  # the held peg's start grip follows the drawn (bent) spring: 7.875 N needs more command
+        assert peg.cfg.grip_spring_scale == 0.004 and peg.task.start_grip > 0.95
+    finally:
+        peg.close()
+    with pytest.raises(UserError, match="grip_spring_scales"):
+        sim.config_from({"grip_spring_scales": [0.004, -0.001]})
+
+
 def test_bent_spring_squeezes_the_force_it_promises():
     """With the exponential spring the pads read what `grip_force` says, within 30 %, at two commands."""
     cfg = sim.SimConfig(grip_spring_scale=0.004)
