@@ -153,7 +153,8 @@ class SimConfig:
     # Every number must be finite; positions may have any sign, these may be zero, and every other
     # number (a mass, a length, a rate ...) must be > 0.
     _SIGNED = ("external_eye", "external_target")
-    _MAY_BE_ZERO = ("pose_scale", "grip_spring_scale", "grip_spring_scales", "tactile_noise", "low_light_noise", "finger_friction")
+    _MAY_BE_ZERO = ("pose_scale", "grip_spring_scale", "grip_spring_scales", "tactile_noise", "low_light_noise",
+                    "finger_friction")
 
     def grip_force(self, overshoot: float) -> float:
         """N per pad that the gripper drive squeezes with when its target lies `overshoot` m (>= 0) past the
@@ -569,7 +570,8 @@ class Env:
         return dataclasses.replace(base, grip_spring_scale=float(base.grip_spring_scales[k]))
 
     def reset(self, seed: int | None = None) -> tuple[dict, dict]:
-        """Rebuild the scene for episode `seed` (everything random comes from one local Generator; None = 0)."""
+        """Rebuild the scene for episode `seed` (everything random comes from one local Generator, the drawn
+        gripper spring from one of its own, `episode_config`; None = 0)."""
         self.seed = int(seed) if seed is not None else 0
         self.cfg = self.episode_config(self.seed)
         cid, cfg = self.cid, self.cfg
