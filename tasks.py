@@ -699,8 +699,40 @@ class Expert:
         return float((rows / rows.max()).sum()) if rows.max() > 1e-6 else 0.0
 
     def _grip_for(self, half_width: float, force: float) -> float:
-        """Gripper command that squeezes an object of this half width with `force` N per pad."""
-        return self.env.cfg.grip_command(half_width, force)
+        """Gripper command that squeezes an object of this half width with `force` N per pad, by the spring
+        law this mode knows: the oracle the episode's own, the others the cell's nominal one (`Env.base_cfg`).
+        The two differ when the cell draws its spring per episode (`SimConfig.grip_spring_scales`); then only
+        the pads tell how hard a command squeezes, and the tactile expert corrects it (`_squeeze_to`)."""
+        cfg = self.env.cfg if self.mode == "oracle" else self.env.base_cfg
+        return cfg.grip_command(half_width, force)
+
+    SQUEEZE_GAIN, SQUEEZE_STEP = 0.008, 0.002  # command per N of force error (0.34 mm/N), and at most per step
+    CONTACT_N = 0.02  # N on a pad that counts as touching: a finger still travelling reads 0
+
+    def _regrip(self, half_width: float, force: float) -> float:
+        """Command for a harder (or softer) squeeze of a held object: the present command plus the nominal
+        law's difference between `force` and the pads' present reading, so that a spring stiffer or softer
+        than the nominal one changes the step, not the force held before it."""
+        now = sum(self._pads()) / 2
+        return self.grip + self._grip_for(half_width, force) - self._grip_for(half_width, now)
+
+    def _squeeze_to(self, force: float, max_n: int = 60) -> Iterator[np.ndarray]:
+        """Force loop on the pads: while both pads touch (> CONTACT_N) and the reading is steady (it moved
+        less than 5 % of `force` since the last step; a closing finger's is not), move the gripper command by SQUEEZE_GAIN x (force - mean pad
+        reading), at most SQUEEZE_STEP; stop when the reading is within 10 % of `force` N for 3 steps in a
+        row. Every step depends on the readings and the command alone, which the policy observes too."""
+        n_ok, before = 0, None
+        for _ in range(max_n):
+            l, r = self._pads()
+            now = (l + r) / 2
+            err = force - now
+            n_ok = n_ok + 1 if abs(err) <= 0.1 * force else 0
+            if n_ok >= 3:
+                return
+            if min(l, r) > self.CONTACT_N and before is not None and abs(now - before) < 0.05 * force:
+                self.grip += float(np.clip(self.SQUEEZE_GAIN * err, -self.SQUEEZE_STEP, self.SQUEEZE_STEP))
+            before = now
+            yield self._action()
 
     # -- task scripts ----------------------------------------------------------------------
     def _script_peg(self) -> Iterator[np.ndarray]:
@@ -742,8 +774,9 @@ class Expert:
         yield from self._move((cx, cy, 0.10), 0.15, grip=g_open, perturb=True)
         yield from self._move((cx, cy, z_grasp), 0.08)
         yield from self._move((cx, cy, z_grasp), 0.1, grip=self._grip_for(half[1], force))
-        yield from self._hold(6)
+        yield from self._hold(6)  # the fingers close onto the chip
         if self.mode == "tactile":
+            yield from self._squeeze_to(force)
             # slip test: lift 12 mm; if the chip stays behind, the length of pad it covers shrinks (or it leaves
             # the pad). Then squeeze 1.5x harder and retry; the first force that holds is < 1.5x the holding force.
             for _ in range(8):
@@ -757,11 +790,13 @@ class Expert:
                 if shrink < 0.7:  # creep of a few mm happens even at twice the Coulomb force
                     break
                 force *= 1.5
-                yield from self._move((cx, cy, z_grasp + 0.012), 0.1, grip=self._grip_for(half[1], force))
+                yield from self._move((cx, cy, z_grasp + 0.012), 0.1, grip=self._regrip(half[1], force))
+                yield from self._squeeze_to(force)
                 yield from self._move((cx, cy, z_grasp), 0.06)
                 yield from self._hold(3)
             force *= 1.25  # margin for the transport; 1.5 x 1.25 stays below the 2x breaking margin
-            yield from self._move(self.tcp, 0.1, grip=self._grip_for(half[1], force))
+            yield from self._move(self.tcp, 0.1, grip=self._regrip(half[1], force))
+            yield from self._squeeze_to(force)
         yield from self._move((cx, cy, 0.08), 0.08)
         yield from self._move((tx, ty, 0.08), 0.12)
         yield from self._move((tx, ty, t.FLOOR + self.CHIP_RELEASE_Z + z_grasp), 0.06)

@@ -276,6 +276,43 @@ def test_bent_spring_squeezes_the_force_it_promises():
             env.close()
 
 
+def test_tactile_chip_squeeze_closes_on_the_pads_whatever_the_spring():
+    """Only the oracle knows an episode's drawn spring: the others command by the cell's nominal (linear)
+    law. On a bent spring that open-loop command squeezes a fraction of its force (nominal), while the
+    tactile expert's force loop (`Expert._squeeze_to`) reaches its force on the pads before it holds."""
+    cfg = sim.SimConfig(pose_scale=0, grip_spring_scales=(0.004,))  # nominal law linear, every episode bent
+    hold_nom = cfg.chip_creep_factor * cfg.chip_mass_nominal * 9.81 / (2 * cfg.chip_friction)
+    targets = {"tactile": 0.7 * cfg.chip_break_ratio[0] * hold_nom * cfg.chip_mass_range[0] / cfg.chip_mass_nominal,
+               "nominal": 1.5 * hold_nom}  # each script's first squeeze (tasks.Expert._script_chip)
+    reached = {}
+    for mode in ("tactile", "nominal"):
+        env = sim.Env("chip", render=False, config=cfg)
+        try:
+            obs, _ = env.reset(seed=3)
+            expert = tasks.Expert(env, mode, detours=False)
+            # what follows the first squeeze: the slip test's wait (tactile), the end of the 6-step hold (nominal)
+            name = "_wait_grasp" if mode == "tactile" else "_hold"
+            inner = getattr(expert, name)
+
+            def spy(*args, expert=expert, mode=mode, inner=inner):
+                if mode == "tactile":
+                    reached.setdefault(mode, sum(expert._pads()) / 2)
+                yield from inner(*args)
+                if mode == "nominal":
+                    reached.setdefault(mode, sum(expert._pads()) / 2)
+
+            setattr(expert, name, spy)
+            for _ in range(300):
+                obs, *_ = env.step(expert.act(obs))
+                if mode in reached:
+                    break
+        finally:
+            env.close()
+    assert env.cfg.grip_spring_scale == 0.004 and env.base_cfg.grip_spring_scale == 0.0
+    assert reached["tactile"] == pytest.approx(targets["tactile"], rel=0.15), reached
+    assert reached["nominal"] < 0.5 * targets["nominal"], reached
+
+
 def test_grasp_near_the_tip_lights_tip_rows_only():
     """The chip is grasped with the fingertips 1.5 mm above the table: only the tip rows touch it."""
     env = sim.Env("chip", render=False)
