@@ -97,7 +97,8 @@ class SimConfig:
     grip_spring_ref: float = 0.01  # m, d_ref: the overshoot at which the exponential spring equals the linear one
     grip_spring_scales: tuple[float, ...] = ()  # m; when given, every episode draws its grip_spring_scale from
     #   these (uniformly, from its seed, on a stream of its own so that no other draw of the episode moves):
-    #   a command then means a different force from episode to episode and only the pads say which
+    #   a command then means a different force from episode to episode and only the pads say which; the
+    #   experts but the oracle know only grip_spring_scale, the cell's nominal spring (tasks.Expert._grip_for)
     grip_force_cap: float = 30.0  # N per pad; well below the 2F-85's 235 N, enough for every task here
     finger_speed: float = 0.05  # m/s per finger (100 mm/s closing), within the 2F-85's 20-150 mm/s
     finger_friction: float = 1.0  # rubber pad on plastic/metal
