@@ -718,9 +718,10 @@ class Expert:
 
     def _squeeze_to(self, force: float, max_n: int = 60) -> Iterator[np.ndarray]:
         """Force loop on the pads: while both pads touch (> CONTACT_N) and the reading is steady (it moved
-        less than 5 % of `force` since the last step; a closing finger's is not), move the gripper command by SQUEEZE_GAIN x (force - mean pad
-        reading), at most SQUEEZE_STEP; stop when the reading is within 10 % of `force` N for 3 steps in a
-        row. Every step depends on the readings and the command alone, which the policy observes too."""
+        less than 5 % of `force` since the last step; a closing finger's is not), move the gripper command
+        by SQUEEZE_GAIN x (force - mean pad reading), at most SQUEEZE_STEP; stop when the reading is within
+        10 % of `force` N for 3 steps in a row. Every step depends on the readings and the command alone,
+        which the policy observes too."""
         n_ok, before = 0, None
         for _ in range(max_n):
             l, r = self._pads()
