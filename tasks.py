@@ -687,6 +687,10 @@ class Expert:
         fs = self.env.cfg.taxel_full_scale
         return float(tac[0].sum() * fs), float(tac[1].sum() * fs)
 
+    def _squeeze(self) -> float:
+        """Mean of the two pads' forces (N): how hard the gripper squeezes a held object."""
+        return sum(self._pads()) / 2
+
     def _row_centroid(self) -> float:
         """Mean row (0 palm .. 6 fingertip) of the pressure on both pads; nan without contact."""
         tac = self.obs["tactile"].sum(0)  # [7, 4]
@@ -713,8 +717,7 @@ class Expert:
         """Command for a harder (or softer) squeeze of a held object: the present command plus the nominal
         law's difference between `force` and the pads' present reading, so that a spring stiffer or softer
         than the nominal one changes the step, not the force held before it."""
-        now = sum(self._pads()) / 2
-        return self.grip + self._grip_for(half_width, force) - self._grip_for(half_width, now)
+        return self.grip + self._grip_for(half_width, force) - self._grip_for(half_width, self._squeeze())
 
     def _squeeze_to(self, force: float, max_n: int = 60) -> Iterator[np.ndarray]:
         """Force loop on the pads: while both pads touch (> CONTACT_N) and the reading is steady (it moved

@@ -296,10 +296,10 @@ def test_tactile_chip_squeeze_closes_on_the_pads_whatever_the_spring():
 
             def spy(*args, expert=expert, mode=mode, inner=inner):
                 if mode == "tactile":
-                    reached.setdefault(mode, sum(expert._pads()) / 2)
+                    reached.setdefault(mode, expert._squeeze())
                 yield from inner(*args)
                 if mode == "nominal":
-                    reached.setdefault(mode, sum(expert._pads()) / 2)
+                    reached.setdefault(mode, expert._squeeze())
 
             setattr(expert, name, spy)
             for _ in range(300):
