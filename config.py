@@ -46,6 +46,7 @@ MODEL_INT_RANGES: dict[str, tuple[int, int, str]] = {
     "expert_width": (1, 4096, ""),
     "expert_layers": (1, 48, "with 0 the action expert would never read the observation"),
     "flow_steps": (1, 1000, "each Euler step is one pass of the action expert per query"),
+    "flow_samples": (1, 64, "each draw is one more pass of the action expert per training sample"),
     "act_latent": (1, 1024, ""),
 }
 MAX_BATCH = 4096  # samples per optimizer step and process, 128x the default 32: larger is a typo, not a batch
@@ -116,6 +117,9 @@ class ModelConfig:
     expert_width: int = 128  # E
     expert_layers: int = 2
     flow_steps: int = 10  # Euler steps at inference
+    flow_samples: int = 1  # training only: (t, ε) draws per observation in the flow-matching loss, all on
+    #   one prefix, so that the vision, fusion and forecaster passes are paid once for k action-expert
+    #   passes (k draws average out more of the loss's t and ε noise)
     expert_conditioning: Literal["time", "time+instruction"] = "time+instruction"  # what the expert's
     #   adaptive norms read: the flow time ("time", π0.5's, and what a checkpoint without the key gets), or
     #   also the instruction's mean word embedding (DiT's class label), so that every layer of the expert

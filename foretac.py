@@ -239,6 +239,11 @@ def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | No
     return out.permute(0, 3, 1, 2).reshape(B, V, C, Hi, Wi)
 
 
+def _tile(x: torch.Tensor, k: int) -> torch.Tensor:
+    """[B, ...] -> [k·B, ...], the batch repeated k times in order (row j·B + b is sample b)."""
+    return x.repeat(k, *([1] * (x.dim() - 1)))
+
+
 class VLBackbone(nn.Module):
     """z_VL = Transformer([z_vis; z_lan+pro]) (Eq. 1): image tokens, instruction tokens, state tokens."""
 
@@ -666,19 +671,25 @@ class ForeTacVLA(PolicyModule):
         actions = batch["actions"].float()  # [B, H, A]
         mask = batch["actions_mask"].to(actions.device)  # [B, H]
         B, H, A = actions.shape
+        k = c.flow_samples  # draws per observation; N = k·B rows below, draw-major (row j·B + b)
         use_gt = c.uses_forecast and progress < c.curriculum_switch
         # π0 convention: t=1 noise, t=0 data; t = 0.999·Beta(1.5, 1) + 0.001, drawn by inverting the
         # Beta(1.5, 1) CDF t^1.5 so that a local generator drives it.
-        u = torch.rand(B, device=actions.device, generator=generator)
-        t = 0.999 * u.pow(1.0 / 1.5) + 0.001  # [B]
-        noise = torch.randn(actions.shape, device=actions.device, generator=generator)  # ε [B, H, A]
+        u = torch.rand(k * B, device=actions.device, generator=generator)
+        t = 0.999 * u.pow(1.0 / 1.5) + 0.001  # [N]
+        noise = torch.randn((k * B, H, A), device=actions.device, generator=generator)  # ε [N, H, A]
         if self.training and c.image_shift > 0:  # augmentation, drawn after the flow-matching noise
             batch = {**batch, "images": random_shift(batch["images"], c.image_shift, generator)}
         prefix, prefix_mask, delta = self._prefix(batch, batch["tactile_future"] if use_gt else None)
-        x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions  # [B, H, A]
-        v = self.expert(x_t, t, self.expert.prefix_kv(prefix), prefix_mask,
-                        task=self._task(batch, prefix.device))  # [B, H, A]
-        err = (v - (noise - actions)).pow(2).mean(-1)  # [B, H]
+        task = self._task(batch, prefix.device)  # [B, D] or None
+        kv = self.expert.prefix_kv(prefix)  # expert_layers × 2 × [B, heads, L, E/heads]
+        if k > 1:  # one prefix, k draws: tile along the batch
+            actions, mask, prefix_mask = _tile(actions, k), _tile(mask, k), _tile(prefix_mask, k)  # [N, ...]
+            kv = [(_tile(kk, k), _tile(vv, k)) for kk, vv in kv]
+            task = None if task is None else _tile(task, k)
+        x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions  # [N, H, A]
+        v = self.expert(x_t, t, kv, prefix_mask, task=task)  # [N, H, A]
+        err = (v - (noise - actions)).pow(2).mean(-1)  # [N, H]
         w = mask.float()
         action_loss = (err * w).sum() / w.sum().clamp(min=1.0)
         metrics = {"action_loss": float(action_loss.detach())}

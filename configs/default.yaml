@@ -24,6 +24,7 @@ model:
   expert_width: 128
   expert_layers: 2
   flow_steps: 10
+  flow_samples: 1
   expert_conditioning: time+instruction
   delta_actions: true
   lora_rank: 0

@@ -205,6 +205,33 @@ def test_action_mask_excludes_steps_past_episode_end():
 
 
 # ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("variant,progress", [("foretac", 0.5), ("foretac", 0.9), ("vla", 0.5)])
+def test_flow_samples_on_one_prefix_equal_the_batch_repeated(variant, progress):
+    """k (t, ε) draws per observation on one prefix (the fast path) give the loss and the gradients of
+    one draw each on the batch repeated k times, which recomputes the prefix for every copy (the naive
+    path): both draw t and ε for k·B rows from the same generator, draw-major."""
+    k = 3
+    fast = make_model(variant, f"model.flow_samples={k}", "model.image_shift=0")
+    naive = make_model(variant, "model.image_shift=0", seed=1)
+    naive.load_state_dict(fast.state_dict())
+    batch = make_batch(fast.cfg, B=2)
+    batch["actions_mask"][1, 5:] = False  # a chunk past its episode's end
+    repeated = {key: (val.repeat(k, *([1] * (val.dim() - 1))) if torch.is_tensor(val) else val * k)
+                for key, val in batch.items()}
+    losses = []
+    for model, b in ((fast, batch), (naive, repeated)):
+        model.train().zero_grad()
+        loss, metrics = loss_with(model, b, progress, seed=4)
+        loss.backward()
+        losses.append((loss.item(), metrics["action_loss"], metrics["forecast_loss"]))
+    assert losses[0] == pytest.approx(losses[1], rel=1e-5)
+    for (name, p_fast), p_naive in zip(fast.named_parameters(), naive.parameters()):
+        if p_fast.grad is not None:
+            assert torch.allclose(p_fast.grad, p_naive.grad, rtol=1e-4, atol=1e-7), name
+    one = make_model(variant, "model.image_shift=0")  # and k = 1 is another loss, not the same draws
+    assert loss_with(one.train(), batch, progress, seed=4)[1]["action_loss"] != pytest.approx(losses[0][1], rel=1e-3)
+
+
 def test_attention_matches_naive_reference():
     attn = seeded(0, lambda: foretac.Attention(16, 4, ctx_dim=8))
     g = gen(1)
