@@ -726,7 +726,7 @@ class ForeTacVLA(PolicyModule):
         task = self._task(obs, prefix.device)  # [B, D] or None
         n = 1 if task is None else B  # rows per step: the time alone, or one per sample (step-major)
         mods = self.expert.modulations(times.repeat_interleave(n), None if task is None else
-                                       task.repeat(c.flow_steps, 1))  # expert_layers × [flow_steps·n, 1, 9E]
+                                       _tile(task, c.flow_steps))  # expert_layers × [flow_steps·n, 1, 9E]
         for i in range(c.flow_steps):
             t = times[i].expand(B)  # [B]
             step = [m[i * n:(i + 1) * n] for m in mods]  # expert_layers × [n, 1, 9E]
