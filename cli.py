@@ -4,6 +4,7 @@ Commands
   demo               the main job: evaluate the shipped checkpoint and record GIFs
                      (--from-scratch: collect -> train -> eval on a small built-in setting)
   collect            record demonstrations (a scripted expert in sim, or a person on the real cell)
+  merge              one data folder from several (demonstrations plus `collect --policy` episodes)
   train              train a variant on collected demonstrations
   eval               closed-loop success rates in sim (or on the real cell)
   select             a run's checkpoint by closed-loop success on validation seeds (train.keep_every)
@@ -69,6 +70,11 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
                    help="sim: record this many more steps of the teacher past each success, so that the last "
                         "frames' action chunks are whole (a chip demonstration otherwise ends one step into its "
                         "release) (default: %(default)s)")
+    p.add_argument("--policy", default=None, metavar="CKPT",
+                   help="sim: a trained checkpoint that drives the arm in short bursts while the teacher labels every "
+                        "step (DAgger-style on-policy detours); the recorded actions stay the teacher's")
+    p.add_argument("--policy-share", type=float, default=0.25,
+                   help="with --policy: the expected fraction of steps the policy drives (default: %(default)s)")
     p.add_argument("--env", choices=("sim", "real"), default="sim", help="a simulator expert, or a person on the real cell")
     p.add_argument("--robot", default="configs/robot.yaml", help="robot config for --env real")
     p.add_argument("--mode", choices=("freedrive", "external"), default="freedrive",
@@ -77,6 +83,14 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--yes", action="store_true", help="--env real: skip the confirmation before the first motion")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_collect)
+
+    p = sub.add_parser("merge", help="one data folder from several (demonstrations plus collect --policy episodes)",
+                       description="Hard-link (or copy) the episodes of several data folders of one cell and teacher "
+                                   "into a new folder that `train` reads, e.g. for DAgger's aggregation.")
+    p.add_argument("--data", required=True, help="comma-separated data folders written by `collect`")
+    p.add_argument("--out", required=True, help="the new folder (must not exist, or be empty)")
+    p.add_argument("--episodes", type=int, default=None, help="per task from each folder, its first by seed (default: all)")
+    p.set_defaults(func=cmd_merge)
 
     p = sub.add_parser("train", help="train a variant on collected demonstrations",
                        description="Train --variant on the episodes in --data; last.pt / best.pt / log.jsonl go to --out. "
@@ -201,6 +215,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
     sim_config = _sim_overrides(args.sim_set, args.env)
     if args.env == "real" and args.tail:
         raise UserError("--tail only applies to the simulator's teacher; drop it with --env real.")
+    if args.env == "real" and args.policy:
+        raise UserError("--policy only applies to the simulator's teacher; drop it with --env real.")
     if args.env == "real":
         try:
             import robot
@@ -216,11 +232,24 @@ def cmd_collect(args: argparse.Namespace) -> int:
         return 0
     summary = collect.collect(tasks, args.episodes, args.out, workers=args.workers, seed=args.seed,
                               condition=args.condition, image_size=args.image_size, progress=not args.no_progress,
-                              sim_config=sim_config or None, expert=args.expert, tail=args.tail)
+                              sim_config=sim_config or None, expert=args.expert, tail=args.tail,
+                              policy=args.policy, policy_share=args.policy_share)
     print(format_table(["task", "episodes", "attempts", "expert"],
                        [[task, r["episodes"], r["attempts"], f"{r['success_rate']:.0%}"] for task, r in summary["tasks"].items()]))
     print(f"{summary['successes_run']} new episodes in {summary['seconds']:.0f} s "
           f"({summary['episodes_per_s']:.2f} episodes/s) -> {summary['out']}")
+    return 0
+
+
+def cmd_merge(args: argparse.Namespace) -> int:
+    import data
+
+    meta = data.merge_folders([f for f in args.data.split(",") if f], args.out, args.episodes)
+    tasks = sorted({e["task"] for e in meta["episodes"]})
+    print(format_table(["task"] + [f"from {m['folder']}" for m in meta["settings"]["merged"]],
+                       [[t] + [sum(e["task"] == t and e["source"] == i for e in meta["episodes"])
+                               for i in range(len(meta["settings"]["merged"]))] for t in tasks]))
+    print(f"{len(meta['episodes'])} episodes -> {args.out}")
     return 0
 
 

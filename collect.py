@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import json
 import os
 import time
@@ -62,19 +63,58 @@ def attempt_seed(seed: int, task: str, attempt: int) -> int:
     return seed * 10 * ATTEMPTS_PER_TASK + TASKS.index(task) * ATTEMPTS_PER_TASK + attempt
 
 
-def record_attempt(env: Any, expert: Any, task: str, seed: int, teacher: str, tail: int = 0) -> dict:
+@dataclasses.dataclass
+class PolicyBursts:
+    """On-policy detours for `collect --policy` (DAgger, Ross et al. 2011, with the teacher as the expert
+    that labels): at random moments a trained policy takes the arm for `length` steps while the teacher
+    keeps running its script on the same observations; the executed action is the policy's, the recorded
+    one the teacher's. After a burst the teacher's own action is executed again and leads the arm back to
+    its plan, so an episode shows the states the learner drives into and the teacher's way out of them.
+
+    `policy`: reset(seed), observe(obs), act(obs) -> action [A] (evaluate.Policy). `share`: the expected
+    fraction of an episode's steps under the policy: a burst starts at a step outside one with probability
+    share / (mean length x (1 - share)), so the gaps between bursts average mean length x (1 - share) / share.
+    """
+
+    policy: Any
+    share: float
+    length: tuple[int, int] = (10, 30)  # steps of one burst, drawn uniformly (inclusive): 0.17-0.5 s at 60 Hz
+
+    def start_probability(self) -> float:
+        mean = sum(self.length) / 2
+        return self.share / (mean * (1.0 - self.share))
+
+
+def record_attempt(env: Any, expert: Any, task: str, seed: int, teacher: str, tail: int = 0,
+                   bursts: PolicyBursts | None = None) -> dict:
     """Roll the expert out once from `seed`; the episode pairs the observation at t with the expert's action
     at t: the one applied, or its `label` where the expert records another (its DART detours).
     `teacher` names the expert in the episode file; after a success, `tail` more steps are recorded
-    (module docstring), up to the first step that fails the task."""
+    (module docstring), up to the first step that fails the task. With `bursts` the policy drives some
+    steps (`PolicyBursts`; their timing comes from the seed), the recorded actions stay the teacher's, and
+    the episode dict also holds `policy_steps`, the number of steps the policy drove."""
     obs, info = env.reset(seed=seed)
     expert.reset()
     instruction = str(obs["instruction"])
     frames: dict[str, list[np.ndarray]] = {k: [] for k in ARRAY_KEYS}
+    rng = np.random.default_rng([seed, 2])  # burst timing; the env's and the teacher's streams are their own
+    if bursts is not None:
+        bursts.policy.reset(seed)
+        p_start, (lo, hi) = bursts.start_probability(), bursts.length
+    left, policy_steps = 0, 0  # steps left in the present burst; steps the policy drove
 
-    def step(obs: dict) -> tuple:
-        action = np.asarray(expert.act(obs), dtype=np.float32)  # [A], executed
+    def step(obs: dict, may_burst: bool = True) -> tuple:
+        nonlocal left, policy_steps
+        action = np.asarray(expert.act(obs), dtype=np.float32)  # [A], executed unless a burst is on
         label = np.asarray(getattr(expert, "label", action), dtype=np.float32)  # [A], recorded (DART)
+        if bursts is not None:
+            if left == 0 and may_burst and rng.random() < p_start:
+                left = int(rng.integers(lo, hi + 1))
+            if left > 0:
+                action = np.asarray(bursts.policy.act(obs), dtype=np.float32)  # [A], the learner's
+                left, policy_steps = left - 1, policy_steps + 1
+            else:
+                bursts.policy.observe(obs)
         # Copies: an env may hand out the same buffers every step.
         frames["images"].append(np.array(obs["images"], dtype=np.uint8))  # [V, C, Hi, Wi]
         frames["state"].append(np.array(obs["state"], dtype=np.float32))  # [S]
@@ -87,23 +127,63 @@ def record_attempt(env: Any, expert: Any, task: str, seed: int, teacher: str, ta
         if terminated or truncated:
             break
     success = bool(info.get("success", False))
+    left = 0  # a tail is the teacher's alone
     for _ in range(tail if success else 0):
-        obs, *_, after = step(obs)
+        obs, *_, after = step(obs, may_burst=False)
         if after.get("failed"):  # the tail shows only what keeps the task done
             for k in ARRAY_KEYS:
                 frames[k].pop()
             break
-    return make_episode(frames, task=task, instruction=instruction, seed=seed, success=success, env="sim",
-                        expert=teacher)
+    ep = make_episode(frames, task=task, instruction=instruction, seed=seed, success=success, env="sim",
+                      expert=teacher)
+    if bursts is not None:
+        ep["policy_steps"] = policy_steps
+    return ep
+
+
+def _policy_settings(path: str | os.PathLike, share: float, image_size: int, workers: int, sim_changed: dict,
+                     custom_env: bool) -> dict:
+    """Check `collect --policy` before any folder is made; the runners' policy settings, with the
+    checkpoint's sha256 for meta.json."""
+    if custom_env:
+        raise UserError("--policy drives the simulator's arm; it does not apply with a custom env_factory.")
+    if not isinstance(share, (int, float)) or not 0.0 < share <= 0.75:
+        raise UserError(f"--policy-share must lie in (0, 0.75], got {share!r}: it is the fraction of steps the policy "
+                        f"drives, and the teacher needs the rest to lead the arm back.")
+    import foretac  # torch: only when a policy is asked for
+    from evaluate import trained_sim_settings
+
+    ck = foretac.read_checkpoint(path)  # missing / corrupted / other format -> UserError
+    m = foretac.checkpoint_config(ck).model
+    if m.image_size != image_size:
+        raise UserError(f"checkpoint '{path}' sees {m.image_size}-px images but --image-size is {image_size}; "
+                        f"collect with --image-size {m.image_size}.")
+    here = json.loads(json.dumps(to_dict(sim.config_from(sim_changed))))
+    trained = json.loads(json.dumps(trained_sim_settings(ck)))  # the full sim.SimConfig of its training data
+    differ = sorted(k for k in trained if k in here and trained[k] != here[k])
+    if differ:
+        raise UserError(f"checkpoint '{path}' was trained on another cell ({', '.join(f'{k}={trained[k]!r}' for k in differ)}); "
+                        f"pass the --sim-set values its training data was collected with.")
+    h = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    return {"ckpt": str(path), "sha256": h, "share": float(share), "threads": 1 if workers > 1 else usable_cores()}
 
 
 class _AttemptRunner:
     """Runs attempts in one process, keeping the env of the current task (closed when the task changes)."""
 
-    def __init__(self, factory: Callable, condition: str, image_size: int, out: Path, teacher: str, tail: int = 0):
+    def __init__(self, factory: Callable, condition: str, image_size: int, out: Path, teacher: str, tail: int = 0,
+                 policy: dict | None = None):
         self.factory, self.condition, self.image_size, self.out, self.teacher = factory, condition, image_size, out, teacher
         self.tail = tail
         self.task, self.env, self.expert = None, None, None
+        self.bursts = None
+        if policy is not None:  # torch only where a policy drives: plain collection never imports it
+            import torch
+
+            import evaluate
+            torch.set_num_threads(policy["threads"])
+            self.bursts = PolicyBursts(evaluate.Policy.from_checkpoint(policy["ckpt"], torch.device("cpu")),
+                                       policy["share"])
 
     def run(self, job: tuple[str, int, int]) -> dict:
         task, attempt, seed = job
@@ -111,15 +191,18 @@ class _AttemptRunner:
             self.close()
             self.env, self.expert = self.factory(task, self.condition, self.image_size)
             self.task = task
-        ep = record_attempt(self.env, self.expert, task, seed, self.teacher, self.tail)
+        ep = record_attempt(self.env, self.expert, task, seed, self.teacher, self.tail, self.bursts)
         name = None
         if ep["success"]:
             name = episode_name(task, seed)
             save_episode(self.out / name, ep)
         config = getattr(self.env, "config", None) or getattr(self.env, "cfg", None)
-        return {"task": task, "attempt": attempt, "seed": seed, "success": ep["success"], "file": name,
-                "steps": int(ep["state"].shape[0]),
-                "env_config": to_dict(config) if dataclasses.is_dataclass(config) else None}
+        r = {"task": task, "attempt": attempt, "seed": seed, "success": ep["success"], "file": name,
+             "steps": int(ep["state"].shape[0]),
+             "env_config": to_dict(config) if dataclasses.is_dataclass(config) else None}
+        if "policy_steps" in ep:
+            r["policy_steps"] = ep["policy_steps"]
+        return r
 
     def close(self) -> None:
         if self.env is not None:
@@ -158,7 +241,7 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
             condition: str = "normal", image_size: int = 64, progress: bool = True,
             env_factory: Callable[[str, str, int], tuple[Any, Any]] = sim.env_and_expert,
             max_attempts_factor: int = 3, sim_config: dict | None = None, expert: str = "tactile",
-            tail: int = 0) -> dict:
+            tail: int = 0, policy: str | os.PathLike | None = None, policy_share: float = 0.25) -> dict:
     """Record `episodes` successful demonstrations of `expert` (tasks.MODES) for each task into `out`
     and write meta.json.
 
@@ -168,6 +251,8 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
     returns `(env, expert)`; it must be importable by name (it is sent to spawned workers).
     `sim_config` overrides `sim.SimConfig` fields for the default factory (e.g. {"pose_scale": 0.0}).
     `tail` steps of the teacher are recorded past each success (module docstring).
+    `policy`: a checkpoint of `cli.py train` that drives `policy_share` of the steps in bursts while the
+    teacher labels them (`PolicyBursts`); only episodes that still succeed are kept, as always.
     Returns a summary: per task episodes / attempts / expert success rate, and the timing.
     """
     tasks = list(dict.fromkeys(tasks))
@@ -192,6 +277,7 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
         raise UserError(f"--image-size must lie in 8..{MAX_IMAGE_SIZE}, got {image_size}: an episode keeps "
                         f"every frame of both cameras in memory until it is written (the model uses 64).")
     sim_changed: dict = {}
+    sim_env = env_factory is sim.env_and_expert
     if not isinstance(expert, str) or not expert:
         raise UserError(f"--expert must name a teacher, got {expert!r}.")
     if env_factory is sim.env_and_expert:
@@ -206,6 +292,9 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
         env_factory = functools.partial(sim.env_and_expert, sim_config=dict(sim_config or {}), expert=expert)
     elif sim_config:
         raise UserError("sim_config only applies to the simulator; pass it without a custom env_factory.")
+    policy_run = None
+    if policy is not None:
+        policy_run = _policy_settings(policy, policy_share, image_size, workers, sim_changed, custom_env=not sim_env)
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out '{out}' is a file; pass a folder.")
@@ -217,6 +306,8 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
         settings["sim"] = sim_changed
     if tail:  # recorded only when set, so that folders collected without one resume as before
         settings["tail"] = tail
+    if policy_run is not None:  # the checkpoint by content: a retrained file at the same path is another policy
+        settings["policy"] = {k: policy_run[k] for k in ("sha256", "share")}
     old = _read_meta_raw(out)
     if old is not None:
         check_format_version(old.get("format_version"), out / META_NAME)
@@ -256,7 +347,7 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
     n_run = n_ok = 0
     env_config = old.get("sim_config") if old else None
     t0 = time.perf_counter()
-    args = (env_factory, condition, image_size, out, expert, tail)
+    args = (env_factory, condition, image_size, out, expert, tail, policy_run)
     pool = None  # started at the first attempt: a finished run starts nothing
     try:
         pending = 0
@@ -294,7 +385,10 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
             steps = log.get((t, j), {}).get("steps")
             if steps is None:  # file from a run whose log was lost
                 steps = int(load_episode(out / episode_name(t, s), keys=("state",))["state"].shape[0])
-            new.append({"file": episode_name(t, s), "task": t, "seed": s, "attempt": j, "steps": steps, "expert": expert})
+            entry = {"file": episode_name(t, s), "task": t, "seed": s, "attempt": j, "steps": steps, "expert": expert}
+            if "policy_steps" in log.get((t, j), {}):
+                entry["policy_steps"] = log[(t, j)]["policy_steps"]
+            new.append(entry)
     per_task = dict((old or {}).get("tasks", {}))
     for t in tasks:
         tried = sorted(set(succeeded[t]) | failed[t])

@@ -257,6 +257,77 @@ def index_folder(folder: str | os.PathLike, env: str, fps: float, settings: dict
     return meta
 
 
+# What every folder of a merge must share: the shapes, the rate, the cell and the teacher.
+MERGE_KEYS = ("env", "fps", "image_size", "n_cams", "state_dim", "action_dim", "tactile_shape", "condition",
+              "sim_config", "expert")
+
+
+def merge_folders(sources: Sequence[str | os.PathLike], out: str | os.PathLike, episodes: int | None = None) -> dict:
+    """One data folder `out` from the episodes of several (DAgger's aggregation: demonstrations plus
+    `collect --policy` episodes); `episodes` per task from each source (its first ones by seed), or all.
+
+    The episode files are hard-linked where the file system allows, else copied, into a temporary folder
+    renamed onto `out` when whole; its meta.json lists for each episode the source it came from, and its `settings` name every source's. Sources
+    that differ in a `MERGE_KEYS` field, that share an episode file name, or that hold fewer than
+    `episodes` of a task, and an `out` that already holds anything, are UserErrors before a file is made.
+    """
+    metas = [read_metadata(f) for f in sources]
+    if len(metas) < 2:
+        raise UserError("merge needs at least two data folders; pass them as --data A,B.")
+    if episodes is not None and episodes < 1:
+        raise UserError(f"--episodes must be >= 1, got {episodes}.")
+    first = metas[0]
+    for m in metas[1:]:
+        for k in MERGE_KEYS:
+            a, b = first.get(k), m.get(k)
+            if isinstance(a, dict) and isinstance(b, dict):  # the cell: a field only one side has is one that the
+                #   code added later, whose default keeps the cell as it was
+                field = next((f for f in sorted(set(a) & set(b)) if a[f] != b[f]), None)
+                where, a, b = (f"{k}.{field}", a.get(field), b.get(field)) if field else (None, None, None)
+            else:
+                where = k if a != b else None
+            if where:
+                raise UserError(f"'{m['folder']}' has {where}={b!r} but '{first['folder']}' has {a!r}; "
+                                f"merge only folders collected on the same cell with the same teacher.")
+    tasks = sorted({e["task"] for m in metas for e in m["episodes"]})
+    chosen: list[tuple[int, dict]] = []  # (source index, episode entry)
+    for i, m in enumerate(metas):
+        for task in tasks:
+            eps = sorted((e for e in m["episodes"] if e["task"] == task), key=lambda e: e["seed"])
+            if episodes is not None and len(eps) < episodes:
+                raise UserError(f"'{m['folder']}' holds {len(eps)} episodes of {task}, fewer than --episodes "
+                                f"{episodes}; ask for fewer or collect more.")
+            chosen += [(i, e) for e in eps[:episodes]]
+    names = [e["file"] for _, e in chosen]
+    clash = sorted({n for n in names if names.count(n) > 1})
+    if clash:
+        raise UserError(f"the folders share the episode file '{clash[0]}'; collect them with different --seed values.")
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise UserError(f"--out '{out}' already exists and is not an empty folder; pass a new folder.")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".merging"))  # renamed when whole
+    tmp.chmod(0o755)  # mkdtemp's folder is the owner's alone
+    try:
+        for i, e in chosen:
+            src, dst = Path(metas[i]["folder"]) / e["file"], tmp / e["file"]
+            try:
+                os.link(src, dst)
+            except OSError:  # another file system, or links not allowed: a copy
+                shutil.copyfile(src, dst)
+        meta = {k: first.get(k) for k in ("format_version", *MERGE_KEYS) if k != "expert"}
+        meta.update(finished=True, tasks={},
+                    settings={"env": first.get("env"), "merged": [{"folder": m["folder"], "settings": m.get("settings"),
+                                                                    "episodes": episodes} for m in metas]},
+                    episodes=sorted(({**e, "source": i} for i, e in chosen), key=lambda e: (e["task"], e["seed"])))
+        write_metadata(tmp, meta)
+        os.replace(tmp, out)  # onto a missing or empty folder
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return read_metadata(out)
+
+
 def metadata_files(meta: dict) -> list[Path]:
     """Paths of every episode listed in a metadata dict from `read_metadata`."""
     return [Path(meta["folder"]) / e["file"] for e in meta["episodes"]]

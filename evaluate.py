@@ -113,9 +113,17 @@ class Policy:
              "tactile": torch.from_numpy(np.stack(self.history))[None]}  # [1, K, F, 7, 4]
         return to_device(b, self.device)
 
+    def observe(self, obs: dict) -> None:
+        """Take in this step's observation while another controller acts (the teacher of
+        `collect --policy`): the tactile history advances as in `act`, and the stored chunks, planned for
+        states the arm did not take, are dropped, so that the next `act` queries the model afresh."""
+        self._remember(obs)
+        self.chunks.clear()
+        self.t += 1
+
     def act(self, obs: dict) -> np.ndarray:
         self._remember(obs)  # every step, so that the history has no gaps between queries
-        if self.t % self.replan == 0:
+        if not self.chunks or self.t - self.chunks[-1][0] >= self.replan:  # every `replan` steps from the first
             if self.noise == "fixed":
                 self.gen.manual_seed(self.episode_seed)
             with torch.inference_mode():

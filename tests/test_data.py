@@ -699,6 +699,103 @@ def test_record_attempt_records_the_expert_label_and_executes_the_action():
     assert np.array_equal(ep["state"], ep2["state"])  # executed: the same actions, so the same states
 
 
+class ConstantPolicy:
+    """Stands in for evaluate.Policy in `PolicyBursts`: acts with +5 in every dim, counts its calls."""
+
+    def __init__(self):
+        self.acts, self.observed, self.seeds = 0, 0, []
+
+    def reset(self, seed=None):
+        self.seeds.append(seed)
+
+    def observe(self, obs):
+        self.observed += 1
+
+    def act(self, obs):
+        self.acts += 1
+        return np.full(7, 5.0)
+
+
+def test_policy_bursts_execute_the_policy_and_record_the_teacher():
+    """With bursts, the recorded action at every step is the teacher's answer to that step's observation
+    (FakeExpert: -state, the gripper from the pads), the executed one the policy's during a burst: the
+    states differ from a plain rollout's from the first burst on. The policy sees every step once (act
+    or observe), its share of the steps is near the asked one, and the timing repeats with the seed."""
+    class LongEnv(FakeEnv):
+        max_steps = 4000
+
+        def reset(self, seed):
+            obs, info = super().reset(seed)
+            self.length = 3000
+            return obs, info
+
+    share = 0.3
+    eps = []
+    for _ in range(2):
+        env, policy = LongEnv("peg"), ConstantPolicy()
+        bursts = collect.PolicyBursts(policy, share)
+        eps.append(collect.record_attempt(env, FakeExpert(env), "peg", seed=3, teacher="tactile", bursts=bursts))
+        assert policy.acts + policy.observed == 3000 and policy.acts == eps[-1]["policy_steps"]
+        assert policy.seeds == [3]
+    ep = eps[0]
+    teacher = -ep["state"].astype(np.float64)  # [T, 7]
+    teacher[:, 6] = (ep["tactile"].reshape(len(teacher), -1).mean(1) > 0.5)
+    np.testing.assert_allclose(ep["actions"], teacher, atol=1e-6)
+    assert abs(ep["policy_steps"] / 3000 - share) < 0.06
+    env = LongEnv("peg")
+    plain = collect.record_attempt(env, FakeExpert(env), "peg", seed=3, teacher="tactile")
+    assert "policy_steps" not in plain and not np.array_equal(plain["state"], ep["state"])
+    assert np.array_equal(eps[1]["state"], ep["state"]) and eps[1]["policy_steps"] == ep["policy_steps"]
+    # a tail is the teacher's alone
+    env, policy = FakeEnv("peg"), ConstantPolicy()
+    tailed = collect.record_attempt(env, FakeExpert(env), "peg", 0, "tactile", tail=6,
+                                    bursts=collect.PolicyBursts(policy, 0.75, length=(1, 1)))  # a burst every step
+    assert tailed["policy_steps"] == env.length and policy.observed == 6
+
+
+def test_collect_refuses_a_bad_policy_before_making_a_folder(tmp_path):
+    out = tmp_path / "demos"
+    with pytest.raises(UserError, match="does not exist"):
+        collect.collect(["peg"], 1, out, image_size=16, progress=False, policy=tmp_path / "none.pt")
+    with pytest.raises(UserError, match="--policy-share must lie in"):
+        collect.collect(["peg"], 1, out, image_size=16, progress=False, policy=tmp_path / "none.pt", policy_share=0.9)
+    with pytest.raises(UserError, match="custom env_factory"):
+        run_collect(out, episodes=1, policy=tmp_path / "none.pt")
+    assert not out.exists()
+
+
+def test_merge_takes_the_first_episodes_of_each_folder_and_refuses_what_does_not_fit(tmp_path):
+    """merge: the first N episodes by seed per task of each folder, each listed with its source, as a folder
+    train reads; folders of another shape, folders that share an episode file, too few episodes and an
+    occupied --out are refused before anything is written, and no temporary folder is left behind."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    for folder, seed in ((a, 0), (b, 1)):
+        collect.collect(["peg", "chip"], 3, folder, seed=seed, image_size=IMG, progress=False, env_factory=fake_factory)
+    meta = data.merge_folders([a, b], tmp_path / "ab", episodes=2)
+    assert len(meta["episodes"]) == 8 and meta["expert"] == "tactile"
+    for source, folder in enumerate((a, b)):
+        src = data.read_metadata(folder)
+        for task in ("peg", "chip"):
+            first = sorted((e for e in src["episodes"] if e["task"] == task), key=lambda e: e["seed"])[:2]
+            got = [e for e in meta["episodes"] if e["task"] == task and e["source"] == source]
+            assert [e["file"] for e in got] == [e["file"] for e in first]
+            for e in got:
+                assert (tmp_path / "ab" / e["file"]).read_bytes() == (folder / e["file"]).read_bytes()
+    assert [m["folder"] for m in meta["settings"]["merged"]] == [str(a), str(b)]
+    train_files, val_files = data.split_episodes(meta, 0.25, seed=0)
+    assert len(train_files) + len(val_files) == 8
+    other = tmp_path / "other"
+    collect.collect(["peg", "chip"], 3, other, seed=2, image_size=IMG * 2, progress=False, env_factory=fake_factory)
+    for sources, kw, match in (([a], {}, "at least two"), ([a, a], {}, "share the episode file"),
+                               ([a, other], {}, "image_size=16"), ([a, b], {"episodes": 4}, "fewer than --episodes 4"),
+                               ([a, b], {"episodes": 0}, "--episodes must be >= 1")):
+        with pytest.raises(UserError, match=match):
+            data.merge_folders(sources, tmp_path / "bad", **kw)
+    with pytest.raises(UserError, match="not an empty folder"):
+        data.merge_folders([a, b], tmp_path / "ab")
+    assert not (tmp_path / "bad").exists() and not list(tmp_path.glob(".*merging"))
+
+
 def test_other_format_versions_are_refused(tmp_path):
     """A folder or an episode file of another format version, sim or real, is refused with one sentence:
     it cannot be trained on, indexed or resumed."""

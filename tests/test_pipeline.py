@@ -12,6 +12,7 @@ import os
 import socket
 import subprocess
 import sys
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -973,6 +974,25 @@ def test_without_ensembling_the_newest_chunk_runs_open_loop():
     policy = evaluate.Policy(ChunkModel(6), _identity_normalizer(), 4, torch.device("cpu"))
     got = [policy.act(_obs())[0] for _ in range(10)]
     assert got == [0, 1, 2, 3, 100, 101, 102, 103, 200, 201]
+
+
+def test_observing_keeps_the_history_and_the_next_act_queries_afresh():
+    """Steps another controller drove (`observe`) still enter the tactile history, exactly as `act` would
+    have taken them, and drop the chunks planned before them: the first `act` after them queries the
+    model, and from there queries come every `replan` steps again (replan 4: at steps 3 and 7)."""
+    def obs(t: int) -> dict:
+        return _obs() | {"tactile": np.full((2, 7, 4), t, np.float32)}
+
+    driven = evaluate.Policy(ChunkModel(6, history=3), _identity_normalizer(), 4, torch.device("cpu"))
+    acting = evaluate.Policy(ChunkModel(6, history=3), _identity_normalizer(), 4, torch.device("cpu"))
+    for t in range(3):
+        driven.observe(obs(t)) if t else driven.act(obs(t))
+        acting.act(obs(t))
+        assert [h[0, 0, 0] for h in driven.history] == [h[0, 0, 0] for h in acting.history]
+    assert driven.chunks == deque() and driven.model.queries == 1
+    got = [driven.act(obs(t))[0] for t in range(3, 9)]
+    assert driven.model.queries == 3 and got == [100, 101, 102, 103, 200, 201]
+    assert [h[0, 0, 0] for h in driven.history] == [6, 7, 8]
 
 
 def test_fixed_noise_repeats_the_draw_and_fresh_noise_does_not(dataset, tmp_path):
