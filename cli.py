@@ -73,8 +73,8 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--policy", default=None, metavar="CKPT",
                    help="sim: a trained checkpoint that drives the arm in short bursts while the teacher labels every "
                         "step (DAgger-style on-policy detours); the recorded actions stay the teacher's")
-    p.add_argument("--policy-share", type=float, default=0.25,
-                   help="with --policy: the expected fraction of steps the policy drives (default: %(default)s)")
+    p.add_argument("--policy-share", type=float, default=None,
+                   help="with --policy: the expected fraction of steps the policy drives (default: 0.25)")
     p.add_argument("--env", choices=("sim", "real"), default="sim", help="a simulator expert, or a person on the real cell")
     p.add_argument("--robot", default="configs/robot.yaml", help="robot config for --env real")
     p.add_argument("--mode", choices=("freedrive", "external"), default="freedrive",
@@ -217,6 +217,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
         raise UserError("--tail only applies to the simulator's teacher; drop it with --env real.")
     if args.env == "real" and args.policy:
         raise UserError("--policy only applies to the simulator's teacher; drop it with --env real.")
+    if args.policy_share is not None and not args.policy:
+        raise UserError("--policy-share is the share of steps a --policy drives; pass --policy CKPT with it, or drop it.")
     if args.env == "real":
         try:
             import robot
@@ -233,7 +235,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
     summary = collect.collect(tasks, args.episodes, args.out, workers=args.workers, seed=args.seed,
                               condition=args.condition, image_size=args.image_size, progress=not args.no_progress,
                               sim_config=sim_config or None, expert=args.expert, tail=args.tail,
-                              policy=args.policy, policy_share=args.policy_share)
+                              policy=args.policy, policy_share=0.25 if args.policy_share is None else args.policy_share)
     print(format_table(["task", "episodes", "attempts", "expert"],
                        [[task, r["episodes"], r["attempts"], f"{r['success_rate']:.0%}"] for task, r in summary["tasks"].items()]))
     print(f"{summary['successes_run']} new episodes in {summary['seconds']:.0f} s "
@@ -244,7 +246,11 @@ def cmd_collect(args: argparse.Namespace) -> int:
 def cmd_merge(args: argparse.Namespace) -> int:
     import data
 
-    meta = data.merge_folders([f for f in args.data.split(",") if f], args.out, args.episodes)
+    import sim
+    from common import to_dict
+
+    meta = data.merge_folders([f for f in args.data.split(",") if f], args.out, args.episodes,
+                              sim_defaults=to_dict(sim.SimConfig()))
     tasks = sorted({e["task"] for e in meta["episodes"]})
     print(format_table(["task"] + [f"from {m['folder']}" for m in meta["settings"]["merged"]],
                        [[t] + [sum(e["task"] == t and e["source"] == i for e in meta["episodes"])

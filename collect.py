@@ -18,8 +18,10 @@ Design choices:
 - meta.json is written first with `finished: false` and the collect settings, so an interrupted run
   is resumed only with the same settings; the episodes already on disk count.
 - workers > 1 are spawned processes (no fork: a forked pybullet parent is not safe to copy), each
-  with its own env, fed one attempt at a time. They import this module, data.py and sim.py but
-  never torch.
+  with its own env, fed one attempt at a time. They import this module, data.py and sim.py, and
+  torch only with `--policy`.
+- With `--policy` the learner's rollouts run on one torch thread in every worker, so that the episodes
+  do not depend on the number of workers either (CPU float sums change with the thread count).
 """
 from __future__ import annotations
 
@@ -73,7 +75,8 @@ class PolicyBursts:
 
     `policy`: reset(seed), observe(obs), act(obs) -> action [A] (evaluate.Policy). `share`: the expected
     fraction of an episode's steps under the policy: a burst starts at a step outside one with probability
-    share / (mean length x (1 - share)), so the gaps between bursts average mean length x (1 - share) / share.
+    share / (mean length x (1 - share)), so that the gaps between bursts average about mean length x
+    (1 - share) / share steps.
     """
 
     policy: Any
@@ -141,7 +144,7 @@ def record_attempt(env: Any, expert: Any, task: str, seed: int, teacher: str, ta
     return ep
 
 
-def _policy_settings(path: str | os.PathLike, share: float, image_size: int, workers: int, sim_changed: dict,
+def _policy_settings(path: str | os.PathLike, share: float, image_size: int, sim_changed: dict,
                      custom_env: bool) -> dict:
     """Check `collect --policy` before any folder is made; the runners' policy settings, with the
     checkpoint's sha256 for meta.json."""
@@ -150,11 +153,14 @@ def _policy_settings(path: str | os.PathLike, share: float, image_size: int, wor
     if not isinstance(share, (int, float)) or not 0.0 < share <= 0.75:
         raise UserError(f"--policy-share must lie in (0, 0.75], got {share!r}: it is the fraction of steps the policy "
                         f"drives, and the teacher needs the rest to lead the arm back.")
-    import foretac  # torch: only when a policy is asked for
-    from evaluate import trained_sim_settings
+    import torch  # only when a policy is asked for
 
-    ck = foretac.read_checkpoint(path)  # missing / corrupted / other format -> UserError
-    m = foretac.checkpoint_config(ck).model
+    import foretac
+    from evaluate import Policy, trained_sim_settings
+
+    model, cfg, ck = foretac.load_checkpoint(path)  # missing / corrupted / other format / misfit -> UserError
+    Policy.from_loaded(model, cfg, ck, torch.device("cpu"))  # its eval settings -> UserError
+    m = cfg.model
     if m.image_size != image_size:
         raise UserError(f"checkpoint '{path}' sees {m.image_size}-px images but --image-size is {image_size}; "
                         f"collect with --image-size {m.image_size}.")
@@ -164,8 +170,11 @@ def _policy_settings(path: str | os.PathLike, share: float, image_size: int, wor
     if differ:
         raise UserError(f"checkpoint '{path}' was trained on another cell ({', '.join(f'{k}={trained[k]!r}' for k in differ)}); "
                         f"pass the --sim-set values its training data was collected with.")
-    h = hashlib.sha256(Path(path).read_bytes()).hexdigest()
-    return {"ckpt": str(path), "sha256": h, "share": float(share), "threads": 1 if workers > 1 else usable_cores()}
+    return {"ckpt": str(path), "sha256": _sha256(path), "share": float(share)}
+
+
+def _sha256(path: str | os.PathLike) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 class _AttemptRunner:
@@ -181,9 +190,11 @@ class _AttemptRunner:
             import torch
 
             import evaluate
-            torch.set_num_threads(policy["threads"])
-            self.bursts = PolicyBursts(evaluate.Policy.from_checkpoint(policy["ckpt"], torch.device("cpu")),
-                                       policy["share"])
+            torch.set_num_threads(1)  # the same floats for any --workers (module docstring)
+            loaded = evaluate.Policy.from_checkpoint(policy["ckpt"], torch.device("cpu"))
+            if _sha256(policy["ckpt"]) != policy["sha256"]:
+                raise UserError(f"checkpoint '{policy['ckpt']}' changed while collecting; rerun when it is written.")
+            self.bursts = PolicyBursts(loaded, policy["share"])
 
     def run(self, job: tuple[str, int, int]) -> dict:
         task, attempt, seed = job
@@ -294,7 +305,7 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
         raise UserError("sim_config only applies to the simulator; pass it without a custom env_factory.")
     policy_run = None
     if policy is not None:
-        policy_run = _policy_settings(policy, policy_share, image_size, workers, sim_changed, custom_env=not sim_env)
+        policy_run = _policy_settings(policy, policy_share, image_size, sim_changed, custom_env=not sim_env)
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out '{out}' is a file; pass a folder.")
@@ -414,9 +425,11 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
     short = [t for t in tasks if per_task[t]["episodes"] < episodes]
     if short:
         t = short[0]
-        raise UserError(f"the {expert} expert succeeded in only {per_task[t]['episodes']} of {per_task[t]['attempts']} "
+        who = f"the {expert} expert" + (f" with the policy driving {policy_share:.0%} of the steps" if policy_run else "")
+        fix = "a lower --policy-share or a better policy" if policy_run else "check the simulator"
+        raise UserError(f"{who} succeeded in only {per_task[t]['episodes']} of {per_task[t]['attempts']} "
                         f"attempts on task '{t}' (cap {cap}); the episodes so far are kept in '{out}', "
-                        f"check the simulator or ask for fewer --episodes.")
+                        f"try {fix}, or ask for fewer --episodes.")
     return summary
 
 

@@ -262,7 +262,8 @@ MERGE_KEYS = ("env", "fps", "image_size", "n_cams", "state_dim", "action_dim", "
               "sim_config", "expert")
 
 
-def merge_folders(sources: Sequence[str | os.PathLike], out: str | os.PathLike, episodes: int | None = None) -> dict:
+def merge_folders(sources: Sequence[str | os.PathLike], out: str | os.PathLike, episodes: int | None = None,
+                  sim_defaults: dict | None = None) -> dict:
     """One data folder `out` from the episodes of several (DAgger's aggregation: demonstrations plus
     `collect --policy` episodes); `episodes` per task from each source (its first ones by seed), or all.
 
@@ -270,19 +271,25 @@ def merge_folders(sources: Sequence[str | os.PathLike], out: str | os.PathLike, 
     renamed onto `out` when whole; its meta.json lists for each episode the source it came from, and its `settings` name every source's. Sources
     that differ in a `MERGE_KEYS` field, that share an episode file name, or that hold fewer than
     `episodes` of a task, and an `out` that already holds anything, are UserErrors before a file is made.
+    `sim_defaults` (the fields of `sim.SimConfig()`) fills the cell fields that a folder collected by older
+    code lacks, so that the cells compare field by field and the merged folder records the whole cell.
     """
+    if len({os.path.realpath(f) for f in sources}) < len(sources):
+        raise UserError("merge was given one data folder twice; pass each folder once.")
     metas = [read_metadata(f) for f in sources]
     if len(metas) < 2:
         raise UserError("merge needs at least two data folders; pass them as --data A,B.")
+    for m in metas:
+        if isinstance(m.get("sim_config"), dict) and sim_defaults:
+            m["sim_config"] = json.loads(json.dumps({**sim_defaults, **m["sim_config"]}))
     if episodes is not None and episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {episodes}.")
     first = metas[0]
     for m in metas[1:]:
         for k in MERGE_KEYS:
             a, b = first.get(k), m.get(k)
-            if isinstance(a, dict) and isinstance(b, dict):  # the cell: a field only one side has is one that the
-                #   code added later, whose default keeps the cell as it was
-                field = next((f for f in sorted(set(a) & set(b)) if a[f] != b[f]), None)
+            if isinstance(a, dict) and isinstance(b, dict):  # the cell, field by field
+                field = next((f for f in sorted(set(a) | set(b)) if a.get(f) != b.get(f)), None)
                 where, a, b = (f"{k}.{field}", a.get(field), b.get(field)) if field else (None, None, None)
             else:
                 where = k if a != b else None
@@ -307,14 +314,20 @@ def merge_folders(sources: Sequence[str | os.PathLike], out: str | os.PathLike, 
         raise UserError(f"--out '{out}' already exists and is not an empty folder; pass a new folder.")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".merging"))  # renamed when whole
-    tmp.chmod(0o755)  # mkdtemp's folder is the owner's alone
+    umask = os.umask(0)
+    os.umask(umask)
+    tmp.chmod(0o777 & ~umask)  # as a folder made by mkdir, not mkdtemp's owner-only one
     try:
         for i, e in chosen:
             src, dst = Path(metas[i]["folder"]) / e["file"], tmp / e["file"]
             try:
                 os.link(src, dst)
             except OSError:  # another file system, or links not allowed: a copy
-                shutil.copyfile(src, dst)
+                try:
+                    shutil.copyfile(src, dst)
+                except OSError as e:
+                    raise UserError(f"cannot copy '{src}' into '{out.parent}' ({e.strerror or e}); free some space "
+                                    f"or choose another --out.") from None
         meta = {k: first.get(k) for k in ("format_version", *MERGE_KEYS) if k != "expert"}
         meta.update(finished=True, tasks={},
                     settings={"env": first.get("env"), "merged": [{"folder": m["folder"], "settings": m.get("settings"),

@@ -7,6 +7,7 @@ Run: python -m pytest -q tests/test_cli.py   (add -m "not slow" for the fast loo
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import json
 import shutil
@@ -80,6 +81,26 @@ def test_eval_sim_set_is_recorded_and_a_resume_with_another_cell_is_refused(trai
     assert cli.main(args + ["--sim-set", "peg_depth=0.012"]) == 2
     assert "sim={'peg_depth': 0.01}" in capsys.readouterr().err
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_collect_with_a_policy_records_its_steps_and_resumes_only_with_the_same(trained, tmp_path, capsys):
+    """`collect --policy` through the CLI, on the simulator, with a checkpoint of 6 training steps: its bursts
+    lead the teacher to fail every peg attempt, and the refusal says so; each attempt records how many steps
+    the policy drove, meta.json the checkpoint's sha256 and the share, and a resume with another share is
+    refused."""
+    run, _ = trained
+    ckpt, out = run / "last.pt", tmp_path / "onpolicy"
+    args = ["collect", "--tasks", "peg", "--episodes", "1", "--image-size", "32", "--workers", "1", "--no-progress",
+            "--policy", str(ckpt), "--out", str(out)]
+    assert cli.main(args + ["--policy-share", "0.2"]) == 2
+    assert "with the policy driving 20% of the steps succeeded in only 0 of 3" in capsys.readouterr().err
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["settings"]["policy"] == {"sha256": hashlib.sha256(ckpt.read_bytes()).hexdigest(), "share": 0.2}
+    attempts = [json.loads(line) for line in (out / "attempts.jsonl").read_text().splitlines()]
+    assert len(attempts) == 3 and all(0 < a["policy_steps"] < a["steps"] for a in attempts)
+    assert cli.main(args + ["--policy-share", "0.3"]) == 2
+    assert "policy=" in capsys.readouterr().err
 
 
 def test_user_errors_exit_2_with_one_sentence(dataset, trained, tmp_path, capsys):
@@ -166,7 +187,9 @@ def test_user_errors_exit_2_with_one_sentence(dataset, trained, tmp_path, capsys
         (["collect", "--tasks", "peg", "--episodes", "1", "--policy", ckpt, "--policy-share", "2", "--out",
           str(tmp_path / "o")], "--policy-share"),
         (["merge", "--data", f"{dataset},{tmp_path / 'missing'}", "--out", str(tmp_path / "o")], "missing"),
-        (["merge", "--data", f"{dataset},{dataset}", "--out", str(tmp_path / "o")], "share the episode file"),
+        (["merge", "--data", f"{dataset},{dataset}", "--out", str(tmp_path / "o")], "twice"),
+        (["collect", "--tasks", "peg", "--episodes", "1", "--policy-share", "0.1", "--out", str(tmp_path / "o")],
+         "--policy CKPT"),
         (["bench", "--preset", "quick", "--data", str(dataset), "--set", "train.steps=0", "--out", str(tmp_path / "o")],
          "steps 0"),
         (["bench", "--preset", "quick", "--data", str(dataset), "--set", "model.width=0", "--out", str(tmp_path / "o")],

@@ -10,6 +10,7 @@ import json
 import math
 import os
 import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -748,9 +749,9 @@ def test_policy_bursts_execute_the_policy_and_record_the_teacher():
     assert np.array_equal(eps[1]["state"], ep["state"]) and eps[1]["policy_steps"] == ep["policy_steps"]
     # a tail is the teacher's alone
     env, policy = FakeEnv("peg"), ConstantPolicy()
-    tailed = collect.record_attempt(env, FakeExpert(env), "peg", 0, "tactile", tail=6,
-                                    bursts=collect.PolicyBursts(policy, 0.75, length=(1, 1)))  # a burst every step
-    assert tailed["policy_steps"] == env.length and policy.observed == 6
+    tailed = collect.record_attempt(env, FakeExpert(env), "peg", 0, "tactile", tail=6,  # 5 steps, then the tail
+                                    bursts=collect.PolicyBursts(policy, 0.75, length=(3, 3)))  # bursts back to back
+    assert tailed["policy_steps"] == env.length and policy.observed == 6  # the 2nd burst is cut at the tail
 
 
 def test_collect_refuses_a_bad_policy_before_making_a_folder(tmp_path):
@@ -786,14 +787,41 @@ def test_merge_takes_the_first_episodes_of_each_folder_and_refuses_what_does_not
     assert len(train_files) + len(val_files) == 8
     other = tmp_path / "other"
     collect.collect(["peg", "chip"], 3, other, seed=2, image_size=IMG * 2, progress=False, env_factory=fake_factory)
-    for sources, kw, match in (([a], {}, "at least two"), ([a, a], {}, "share the episode file"),
+    twin = tmp_path / "twin"
+    shutil.copytree(a, twin)
+    for sources, kw, match in (([a], {}, "at least two"), ([a, a], {}, "one data folder twice"),
+                               ([a, twin], {}, "share the episode file"),
                                ([a, other], {}, "image_size=16"), ([a, b], {"episodes": 4}, "fewer than --episodes 4"),
                                ([a, b], {"episodes": 0}, "--episodes must be >= 1")):
         with pytest.raises(UserError, match=match):
             data.merge_folders(sources, tmp_path / "bad", **kw)
     with pytest.raises(UserError, match="not an empty folder"):
         data.merge_folders([a, b], tmp_path / "ab")
-    assert not (tmp_path / "bad").exists() and not list(tmp_path.glob(".*merging"))
+    assert not (tmp_path / "bad").exists()
+
+
+def test_merge_fills_cell_fields_from_the_defaults_and_leaves_nothing_when_a_copy_fails(tmp_path, monkeypatch):
+    """A folder of older code lacks a cell field: filled from `sim_defaults`, it merges with one that has
+    the default and is refused against another value; a merge whose copy fails leaves neither --out nor its
+    temporary folder."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    for folder, seed, cell in ((a, 0, {"x": 1.0}), (b, 1, {"x": 1.0, "y": [2, 3]})):
+        collect.collect(["peg"], 2, folder, seed=seed, image_size=IMG, progress=False, env_factory=fake_factory)
+        meta = json.loads((folder / data.META_NAME).read_text())
+        (folder / data.META_NAME).write_text(json.dumps({**meta, "sim_config": cell}))
+    merged = data.merge_folders([a, b], tmp_path / "ab", sim_defaults={"x": 0.0, "y": [2, 3]})
+    assert merged["sim_config"] == {"x": 1.0, "y": [2, 3]}
+    with pytest.raises(UserError, match=r"sim_config.y=\[2, 3\] but '.*a' has \[4\]"):
+        data.merge_folders([a, b], tmp_path / "no", sim_defaults={"y": [4]})
+
+    def refuse(*args, **kw):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "link", refuse)
+    monkeypatch.setattr(shutil, "copyfile", refuse)
+    with pytest.raises(UserError, match="No space left on device"):
+        data.merge_folders([a, b], tmp_path / "full", sim_defaults={"y": [2, 3]})
+    assert not (tmp_path / "full").exists() and not list(tmp_path.glob(".*merging"))
 
 
 def test_other_format_versions_are_refused(tmp_path):
