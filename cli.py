@@ -245,7 +245,6 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
 def cmd_merge(args: argparse.Namespace) -> int:
     import data
-
     import sim
     from common import to_dict
 

@@ -40,8 +40,8 @@ from tqdm import tqdm
 import sim
 from common import CONDITIONS, TASKS, UserError, append_jsonl, make_pool, output_dir, to_dict, usable_cores
 from tasks import MODES
-from data import (ARRAY_KEYS, FORMAT_VERSION, FPS, META_NAME, check_format_version, episode_name, load_episode,
-                  make_episode, save_episode, write_metadata)
+from data import (ARRAY_KEYS, FORMAT_VERSION, FPS, META_NAME, cell_difference, check_format_version, episode_name,
+                  load_episode, make_episode, save_episode, write_metadata)
 
 ATTEMPTS_NAME = "attempts.jsonl"  # one line per finished collect attempt, appended as it goes
 ATTEMPTS_PER_TASK = 100_000  # seed block of one task; also the upper bound on attempts per task
@@ -100,8 +100,8 @@ def record_attempt(env: Any, expert: Any, task: str, seed: int, teacher: str, ta
     expert.reset()
     instruction = str(obs["instruction"])
     frames: dict[str, list[np.ndarray]] = {k: [] for k in ARRAY_KEYS}
-    rng = np.random.default_rng([seed, 2])  # burst timing; the env's and the teacher's streams are their own
     if bursts is not None:
+        rng = np.random.default_rng([seed, 2])  # burst timing; the env's and the teacher's streams are their own
         bursts.policy.reset(seed)
         p_start, (lo, hi) = bursts.start_probability(), bursts.length
     left, policy_steps = 0, 0  # steps left in the present burst; steps the policy drove
@@ -144,12 +144,9 @@ def record_attempt(env: Any, expert: Any, task: str, seed: int, teacher: str, ta
     return ep
 
 
-def _policy_settings(path: str | os.PathLike, share: float, image_size: int, sim_changed: dict,
-                     custom_env: bool) -> dict:
+def _policy_settings(path: str | os.PathLike, share: float, image_size: int, sim_changed: dict) -> dict:
     """Check `collect --policy` before any folder is made; the runners' policy settings, with the
     checkpoint's sha256 for meta.json."""
-    if custom_env:
-        raise UserError("--policy drives the simulator's arm; it does not apply with a custom env_factory.")
     if not isinstance(share, (int, float)) or not 0.0 < share <= 0.75:
         raise UserError(f"--policy-share must lie in (0, 0.75], got {share!r}: it is the fraction of steps the policy "
                         f"drives, and the teacher needs the rest to lead the arm back.")
@@ -166,10 +163,10 @@ def _policy_settings(path: str | os.PathLike, share: float, image_size: int, sim
                         f"collect with --image-size {m.image_size}.")
     here = json.loads(json.dumps(to_dict(sim.config_from(sim_changed))))
     trained = json.loads(json.dumps(trained_sim_settings(ck)))  # the full sim.SimConfig of its training data
-    differ = sorted(k for k in trained if k in here and trained[k] != here[k])
-    if differ:
-        raise UserError(f"checkpoint '{path}' was trained on another cell ({', '.join(f'{k}={trained[k]!r}' for k in differ)}); "
-                        f"pass the --sim-set values its training data was collected with.")
+    field = cell_difference(trained, here, to_dict(sim.SimConfig()))
+    if field:
+        raise UserError(f"checkpoint '{path}' was trained on another cell ({field}={trained.get(field)!r}, here "
+                        f"{here.get(field)!r}); pass the --sim-set values its training data was collected with.")
     return {"ckpt": str(path), "sha256": _sha256(path), "share": float(share)}
 
 
@@ -291,7 +288,7 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
     sim_env = env_factory is sim.env_and_expert
     if not isinstance(expert, str) or not expert:
         raise UserError(f"--expert must name a teacher, got {expert!r}.")
-    if env_factory is sim.env_and_expert:
+    if sim_env:
         if expert not in MODES:
             raise UserError(f"unknown expert '{expert}'; choose from {', '.join(MODES)}.")
         if condition not in CONDITIONS:
@@ -305,7 +302,9 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
         raise UserError("sim_config only applies to the simulator; pass it without a custom env_factory.")
     policy_run = None
     if policy is not None:
-        policy_run = _policy_settings(policy, policy_share, image_size, sim_changed, custom_env=not sim_env)
+        if not sim_env:
+            raise UserError("--policy drives the simulator's arm; it does not apply with a custom env_factory.")
+        policy_run = _policy_settings(policy, policy_share, image_size, sim_changed)
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out '{out}' is a file; pass a folder.")

@@ -257,6 +257,18 @@ def index_folder(folder: str | os.PathLike, env: str, fps: float, settings: dict
     return meta
 
 
+def cell_difference(a: dict, b: dict, defaults: dict | None = None) -> str | None:
+    """The first field in which two cells (`sim.SimConfig` dicts as meta.json or a checkpoint holds them)
+    differ, or None. With `defaults` (the fields of `sim.SimConfig()`), a field that one of them lacks,
+    recorded by older code, has its default value, and only the fields the code knows are compared."""
+    if defaults:
+        defaults = json.loads(json.dumps(defaults))  # tuples -> lists, as JSON reads them
+        a, b, fields = {**defaults, **a}, {**defaults, **b}, set(defaults)
+    else:
+        fields = set(a) | set(b)
+    return next((f for f in sorted(fields) if a.get(f) != b.get(f)), None)
+
+
 # What every folder of a merge must share: the shapes, the rate, the cell and the teacher.
 MERGE_KEYS = ("env", "fps", "image_size", "n_cams", "state_dim", "action_dim", "tactile_shape", "condition",
               "sim_config", "expert")
@@ -289,7 +301,7 @@ def merge_folders(sources: Sequence[str | os.PathLike], out: str | os.PathLike, 
         for k in MERGE_KEYS:
             a, b = first.get(k), m.get(k)
             if isinstance(a, dict) and isinstance(b, dict):  # the cell, field by field
-                field = next((f for f in sorted(set(a) | set(b)) if a.get(f) != b.get(f)), None)
+                field = cell_difference(a, b)  # both already filled from sim_defaults
                 where, a, b = (f"{k}.{field}", a.get(field), b.get(field)) if field else (None, None, None)
             else:
                 where = k if a != b else None

@@ -800,6 +800,17 @@ def test_merge_takes_the_first_episodes_of_each_folder_and_refuses_what_does_not
     assert not (tmp_path / "bad").exists()
 
 
+def test_cell_difference_fills_older_cells_from_the_defaults():
+    """A field an older cell lacks has its default; with defaults only the code's fields count; without
+    them every field of either cell does."""
+    defaults = {"x": 0.0, "y": (2, 3)}
+    assert data.cell_difference({"x": 1.0}, {"x": 1.0, "y": [2, 3]}, defaults) is None
+    assert data.cell_difference({"x": 1.0}, {"x": 1.0, "y": [4]}, defaults) == "y"
+    assert data.cell_difference({"x": 1.0, "gone": 1}, {"x": 1.0}, defaults) is None
+    assert data.cell_difference({"x": 1.0, "gone": 1}, {"x": 1.0}) == "gone"
+    assert data.cell_difference({"x": 1.0}, {"x": 2.0}, defaults) == "x"
+
+
 def test_merge_fills_cell_fields_from_the_defaults_and_leaves_nothing_when_a_copy_fails(tmp_path, monkeypatch):
     """A folder of older code lacks a cell field: filled from `sim_defaults`, it merges with one that has
     the default and is refused against another value; a merge whose copy fails leaves neither --out nor its
