@@ -236,8 +236,10 @@ def cmd_collect(args: argparse.Namespace) -> int:
                               condition=args.condition, image_size=args.image_size, progress=not args.no_progress,
                               sim_config=sim_config or None, expert=args.expert, tail=args.tail,
                               policy=args.policy, policy_share=0.25 if args.policy_share is None else args.policy_share)
-    print(format_table(["task", "episodes", "attempts", "expert"],
-                       [[task, r["episodes"], r["attempts"], f"{r['success_rate']:.0%}"] for task, r in summary["tasks"].items()]))
+    print(format_table(["task", "episodes", "attempts", "expert", "failed attempts"],
+                       [[task, r["episodes"], r["attempts"], f"{r['success_rate']:.0%}",
+                         ", ".join(f"{n} {why}" for why, n in r["failures"].items()) or "-"]
+                        for task, r in summary["tasks"].items()]))
     print(f"{summary['successes_run']} new episodes in {summary['seconds']:.0f} s "
           f"({summary['episodes_per_s']:.2f} episodes/s) -> {summary['out']}")
     return 0

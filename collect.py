@@ -9,8 +9,8 @@ Design choices:
   makes DART detours (tasks.Expert), and the teacher is recorded per episode and in meta.json.
 - Attempt j of a task uses the seed `attempt_seed(seed, task, j)`; attempts are handed out in order
   of j and never more than the episodes still missing, so the kept episodes are the first successful
-  attempts whatever the number of workers. Failed attempts go to `attempts.jsonl` and are not
-  retried on resume.
+  attempts whatever the number of workers. Failed attempts go to `attempts.jsonl`, each with its
+  reason (`info["failure"]`), and are not retried on resume.
 - `tail` > 0 records that many more steps of the teacher past a success (it ends the episode in sim), so
   that the chunks of the last frames are whole: without it a chip demonstration holds one step of the
   release, the step after which the chip touches nothing, and every chunk step past the end is masked out
@@ -38,7 +38,7 @@ import numpy as np
 from tqdm import tqdm
 
 import sim
-from common import CONDITIONS, TASKS, UserError, append_jsonl, make_pool, output_dir, to_dict, usable_cores
+from common import CONDITIONS, TASKS, UserError, append_jsonl, make_pool, output_dir, tally, to_dict, usable_cores
 from tasks import MODES
 from data import (ARRAY_KEYS, FORMAT_VERSION, FPS, META_NAME, cell_difference, check_format_version, episode_name,
                   load_episode, make_episode, save_episode, write_metadata)
@@ -95,7 +95,8 @@ def record_attempt(env: Any, expert: Any, task: str, seed: int, teacher: str, ta
     `teacher` names the expert in the episode file; after a success, `tail` more steps are recorded
     (module docstring), up to the first step that fails the task. With `bursts` the policy drives some
     steps (`PolicyBursts`; their timing comes from the seed), the recorded actions stay the teacher's, and
-    the episode dict also holds `policy_steps`, the number of steps the policy drove."""
+    the episode dict also holds `policy_steps`, the number of steps the policy drove. `failure` says why an
+    unsuccessful attempt failed (the task's `info["failure"]`, or "not done in time"); None on success."""
     obs, info = env.reset(seed=seed)
     expert.reset()
     instruction = str(obs["instruction"])
@@ -139,6 +140,7 @@ def record_attempt(env: Any, expert: Any, task: str, seed: int, teacher: str, ta
             break
     ep = make_episode(frames, task=task, instruction=instruction, seed=seed, success=success, env="sim",
                       expert=teacher)
+    ep["failure"] = None if success else str(info.get("failure") or "not done in time")  # not saved: attempts.jsonl
     if bursts is not None:
         ep["policy_steps"] = policy_steps
     return ep
@@ -210,6 +212,8 @@ class _AttemptRunner:
              "env_config": to_dict(config) if dataclasses.is_dataclass(config) else None}
         if "policy_steps" in ep:
             r["policy_steps"] = ep["policy_steps"]
+        if not ep["success"]:
+            r["failure"] = ep["failure"]
         return r
 
     def close(self) -> None:
@@ -403,7 +407,9 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
     for t in tasks:
         tried = sorted(set(succeeded[t]) | failed[t])
         per_task[t] = {"target": episodes, "episodes": min(len(succeeded[t]), episodes), "attempts": len(tried),
-                       "failed_seeds": sorted(attempt_seed(seed, t, j) for j in failed[t])}
+                       "failed_seeds": sorted(attempt_seed(seed, t, j) for j in failed[t]),
+                       # reasons from attempts.jsonl; "unknown" for lines logged before they were kept
+                       "failures": tally([log.get((t, j), {}).get("failure") or "unknown" for j in sorted(failed[t])])}
     probe = load_episode(out / new[0]["file"], keys=("images", "state", "actions", "tactile")) if new else None
     meta = {
         "format_version": FORMAT_VERSION, "fps": FPS, "env": "sim", "settings": settings, "finished": True,
@@ -419,7 +425,8 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
     summary = {"out": str(out), "seconds": seconds, "attempts_run": n_run, "successes_run": n_ok,
                "episodes_per_s": n_ok / seconds if seconds > 0 else 0.0,
                "tasks": {t: {"episodes": per_task[t]["episodes"], "attempts": per_task[t]["attempts"],
-                             "success_rate": (len(succeeded[t]) / max(1, len(succeeded[t]) + len(failed[t])))}
+                             "success_rate": (len(succeeded[t]) / max(1, len(succeeded[t]) + len(failed[t]))),
+                             "failures": per_task[t]["failures"]}
                          for t in tasks}}
     short = [t for t in tasks if per_task[t]["episodes"] < episodes]
     if short:

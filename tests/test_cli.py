@@ -99,6 +99,9 @@ def test_collect_with_a_policy_records_its_steps_and_resumes_only_with_the_same(
     assert meta["settings"]["policy"] == {"sha256": hashlib.sha256(ckpt.read_bytes()).hexdigest(), "share": 0.2}
     attempts = [json.loads(line) for line in (out / "attempts.jsonl").read_text().splitlines()]
     assert len(attempts) == 3 and all(0 < a["policy_steps"] < a["steps"] for a in attempts)
+    import tasks  # each failed attempt says why, in the task's own words
+    reasons = tasks.PegTask.FAILURES + ("not done in time",)
+    assert all(a["failure"] in reasons for a in attempts) and sum(meta["tasks"]["peg"]["failures"].values()) == 3
     assert cli.main(args + ["--policy-share", "0.3"]) == 2
     assert "policy=" in capsys.readouterr().err
 

@@ -53,7 +53,9 @@ class FakeEnv:
         self.q = self.q + 0.1 * (np.asarray(action) - self.q) + 0.01 * self.rng.normal(size=7)
         self.t += 1
         done = self.t >= self.length
-        return self._obs(), 0.0, done, False, {"success": done and self.seed % self.fail_every != 1 % self.fail_every}
+        success = done and self.seed % self.fail_every != 1 % self.fail_every
+        return self._obs(), 0.0, done, False, {"success": success,
+                                               "failure": "fake slip" if done and not success else None}
 
     def close(self) -> None:
         pass
@@ -342,6 +344,10 @@ def test_collect_writes_episodes_and_metadata(collected):
         assert np.allclose(ep["actions"][:, :6], -ep["state"][:, :6])
     lines = (collected / collect.ATTEMPTS_NAME).read_text().splitlines()
     assert len(lines) == 8  # per task 3 successes + the failed attempt 1 (seeds 1 and 100001)
+    # why each failed attempt failed: the env's info["failure"] at its last step, logged and tallied
+    failed = [json.loads(x) for x in lines if not json.loads(x)["success"]]
+    assert [(r["seed"], r["failure"]) for r in failed] == [(1, "fake slip"), (100001, "fake slip")]
+    assert meta["tasks"]["peg"]["failures"] == meta["tasks"]["chip"]["failures"] == {"fake slip": 1}
     data.check_metadata(meta, image_size=IMG, n_cams=2)
     with pytest.raises(UserError, match="image_size=8 but the config asks for 64"):
         data.check_metadata(meta, image_size=64)
@@ -362,6 +368,13 @@ def test_collect_resumes_without_redoing_episodes(tmp_path):
     assert all(np.array_equal(ref[k], data.load_episode(victim)[k]) for k in data.ARRAY_KEYS)
     more = run_collect(out, episodes=4)  # asking for more continues with the next attempts
     assert more["attempts_run"] == 2 and len(data.read_metadata(out)["episodes"]) == 8
+    assert more["tasks"]["peg"]["failures"] == {"fake slip": 1}
+    # a log written before reasons were kept: its failures count as "unknown", and are still not redone
+    log = out / collect.ATTEMPTS_NAME
+    lines = [json.loads(x) for x in log.read_text().splitlines()]
+    log.write_text("".join(json.dumps({k: v for k, v in r.items() if k != "failure"}) + "\n" for r in lines))
+    old = run_collect(out, episodes=4)
+    assert old["attempts_run"] == 0 and old["tasks"]["peg"]["failures"] == {"unknown": 1}
 
 
 def test_tail_records_the_chip_teachers_whole_release_past_the_success():
