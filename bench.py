@@ -2,7 +2,11 @@
 
 What it runs, in order (every stage resumes if rerun; a finished one is reused, never redone):
 1. one dataset for every variant: `collect` with the default (`tactile`) teacher, the preset's
-   number of demonstrations per task (`out/data`; or `--data` to reuse a folder);
+   number of demonstrations per task (`out/data`; or `--data` to reuse a folder, used as it is);
+   with the preset's `onpolicy_share` > 0 an on-policy round follows (DAgger, `collect.PolicyBursts`):
+   a `foretac` driver trained from scratch on that data (`out/runs/driver`) takes the arm for that share
+   of the steps while the teacher labels (`out/data_onpolicy`, half the episodes a task), and every
+   variant trains on the first half of each task's demonstrations plus these (`out/data_mixed`);
 2. the scripted experts on the evaluation seeds, the ceiling (`tactile`) and the vision-only floor
    (`nominal`, which ignores touch) of the learned rows;
 3. training, by protocol:
@@ -40,7 +44,7 @@ import evaluate
 import foretac
 import sim
 import train
-from common import CONDITIONS, TASKS, VARIANTS, UserError, atomic_path, atomic_write_text, output_dir
+from common import CONDITIONS, TASKS, VARIANTS, UserError, atomic_path, atomic_write_text, output_dir, to_dict
 from config import Config, config_diff, load_config
 
 CONFIGS = Path(__file__).resolve().with_name("configs")
@@ -78,6 +82,8 @@ class Preset:
     eval_sim: tuple[tuple[str, Any], ...] = ()  # SimConfig on top, for evaluation only
     overrides: tuple[str, ...] = ()  # config overrides of every run, under --set
     eval_workers: int | None = None  # evaluation episodes at a time (None: evaluate.auto_workers)
+    onpolicy_share: float = 0.0  # steps the driver drives in the on-policy round (0: no round; module docstring)
+    driver_seed: int = 0  # training seed of the on-policy round's driver
 
 
 PRESETS = {
@@ -85,7 +91,8 @@ PRESETS = {
     # steps, one trial, episodes cut at 60 steps.
     "quick": Preset(config="smoke.yaml", episodes=2, steps=4, finetune_steps=2, lora_rank=4, trials=1, headline_seeds=2,
                     eval_sim=(("max_steps", {t: 60 for t in TASKS}),), overrides=("train.val_fraction=0.5",),
-                    eval_workers=1),  # episodes of 60 steps: a worker process would take longer to start
+                    eval_workers=1,  # episodes of 60 steps: a worker process would take longer to start
+                    onpolicy_share=0.05),  # a 4-step driver: the teacher mends only short, rare bursts of it
     # The paper's protocol at the project's CPU size: 70 demonstrations a task, 20 trials a task.
     "paper": Preset(config="default.yaml", episodes=70, steps=12000, finetune_steps=4000, lora_rank=8, trials=20,
                     headline_seeds=3),
@@ -169,6 +176,25 @@ def run_experts(preset: Preset, conditions: Sequence[str], progress: bool) -> di
     return out
 
 
+def onpolicy_round(preset: Preset, out: Path, base: Path, cfg: Config, image_size: int, progress: bool) -> Path:
+    """The on-policy round of step 1 (module docstring) on the demonstrations in `base`: train the driver,
+    collect half the episodes a task with it driving `preset.onpolicy_share` of the steps, merge them with
+    the first half of `base`'s. `cfg`: the driver's training config. Each part resumes or is reused like
+    the others. -> the merged folder."""
+    half = preset.episodes // 2
+    driver = out / "runs" / "driver"
+    print(f"bench: the on-policy round's driver, foretac seed {preset.driver_seed} ({cfg.train.steps} steps) -> {driver}")
+    train_or_reuse(base, driver, cfg, progress)
+    onpolicy = out / "data_onpolicy"
+    print(f"bench: {half} episodes a task with the driver taking {preset.onpolicy_share:.0%} of the steps -> {onpolicy}")
+    collect.collect(TASKS, half, onpolicy, workers=2, seed=1, progress=progress, sim_config=dict(preset.sim),
+                    image_size=image_size, policy=driver / "last.pt", policy_share=preset.onpolicy_share)
+    mixed = out / "data_mixed"
+    if not (mixed / data.META_NAME).is_file():  # merge_folders renames a whole folder into place, or nothing
+        data.merge_folders([base, onpolicy], mixed, episodes=half, sim_defaults=to_dict(sim.SimConfig()))
+    return mixed
+
+
 def bench(preset_name: str, out_dir: str | Path, protocol: str = "paper", train_seeds: int = 1,
           variants: Sequence[str] = VARIANTS, data_dir: str | Path | None = None, report_dir: str | Path | None = None,
           device: str = "auto", overrides: Sequence[str] = (), progress: bool = True) -> dict:
@@ -193,11 +219,13 @@ def bench(preset_name: str, out_dir: str | Path, protocol: str = "paper", train_
                         "fine-tunes' rank themselves.")
     plan = {(v, k): run_config(preset, v, protocol, k, base_dir / "last.pt", device, overrides)
             for v in variants for k in seeds_for(v, train_seeds, preset)}
+    driver_cfg = (run_config(preset, "foretac", "scratch", preset.driver_seed, None, device, overrides)
+                  if preset.onpolicy_share > 0 else None)
     image_size = next(iter(plan.values())).model.image_size
 
     def check_data(folder: Path) -> dict:
         meta = data.read_metadata(folder)
-        for cfg in [*plan.values(), *([base_cfg] if base_cfg else [])]:
+        for cfg in [*plan.values(), *(c for c in (base_cfg, driver_cfg) if c is not None)]:
             data.check_metadata(meta, image_size=cfg.model.image_size, n_cams=cfg.model.n_cams,
                                 state_dim=cfg.model.state_dim, action_dim=cfg.model.action_dim)
         return meta
@@ -208,15 +236,24 @@ def bench(preset_name: str, out_dir: str | Path, protocol: str = "paper", train_
                               "train_seeds": train_seeds, "commit": _commit(), "wall_s": {}, "runs": {}}
     old = _read_json(out / "bench.json")  # an earlier call's report: its stage times survive a resume
     t0 = time.perf_counter()
+    round_on = data_dir is None and driver_cfg is not None  # a folder given with --data is used as it is
     if data_dir is None:
         data_dir = out / "data"
         collect.collect(TASKS, preset.episodes, data_dir, workers=2, seed=0, progress=progress,
                         sim_config=dict(preset.sim), image_size=image_size)
         meta = check_data(data_dir)
+    report["wall_s"]["collect"] = round(time.perf_counter() - t0, 1)
+    onpolicy = None
+    if round_on:
+        t0 = time.perf_counter()
+        data_dir = onpolicy_round(preset, out, Path(data_dir), driver_cfg, image_size, progress)
+        meta = check_data(data_dir)
+        onpolicy = {"share": preset.onpolicy_share, "driver": str(out / "runs" / "driver" / "last.pt"),
+                    "driver_seed": preset.driver_seed, "episodes_per_task": preset.episodes // 2}
+        report["wall_s"]["onpolicy"] = round(time.perf_counter() - t0, 1)
     data_dir = Path(data_dir)
     report["data"] = {"folder": str(data_dir), "episodes": len(meta["episodes"]), "expert": meta.get("expert"),
-                      "sim": meta.get("sim_config")}
-    report["wall_s"]["collect"] = round(time.perf_counter() - t0, 1)
+                      "sim": meta.get("sim_config"), "onpolicy": onpolicy}
 
     conditions_used = [c for c in CONDITIONS if c == "normal" or any(v in ROBUST for v in variants)]
     t0 = time.perf_counter()
@@ -308,6 +345,16 @@ def _expert_rows(report: dict, condition: str) -> list[str]:
     return rows
 
 
+def _data_sentence(report: dict) -> str:
+    d = report.get("data", {})
+    what = f"Every run trained on the same {d.get('episodes')} demonstrations (`{d.get('folder')}`)"
+    o = d.get("onpolicy")
+    if o:
+        what += (f", {o['episodes_per_task']} a task of them collected with a `foretac` driver (seed {o['driver_seed']}) "
+                 f"taking {o['share']:.0%} of the steps while the teacher labelled")
+    return what + "."
+
+
 def table_md(report: dict, rows: Sequence[str], paper: dict, title: str) -> str:
     """A paper table as markdown: our successes per task (each seed's, with the paper's in brackets), our
     average with its seed spread and pooled Wilson interval, the seeds, the paper's average."""
@@ -317,7 +364,7 @@ def table_md(report: dict, rows: Sequence[str], paper: dict, title: str) -> str:
              f"{'s' if trials != 1 else ''} a task on "
              f"unseen seeds, condition `normal`, commit `{report.get('commit')}`. A cell lists each training seed's "
              f"successes, then the paper's real-robot result in brackets; the average is the mean over seeds "
-             f"(their min–max) [95 % Wilson interval of all episodes pooled].", "",
+             f"(their min–max) [95 % Wilson interval of all episodes pooled]. {_data_sentence(report)}", "",
              "| method | " + " | ".join(TASKS) + " | average | seeds | paper's average |",
              "|---|" + "---|" * (len(TASKS) + 3)]
     for v in rows:

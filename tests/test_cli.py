@@ -234,6 +234,20 @@ def test_bench_quick_preset_end_to_end_writes_every_report_file_and_resumes(tmp_
     lora = rep["runs"]["foretac/seed0"]["config"]
     assert lora["model"]["lora_rank"] == 4 and lora["train"]["init"].endswith("base_vla/last.pt")
     assert rep["runs"]["act/seed0"]["config"]["train"]["init"] is None  # ACT trains from scratch
+    # the on-policy round: a driver trained on the demonstrations drove some attempts of the second half,
+    # and every run trained on the first demonstration a task plus the first on-policy one
+    import collect
+    import data
+    driver, onpolicy = out / "runs" / "driver" / "last.pt", out / "data_onpolicy"
+    assert rep["data"]["folder"] == str(out / "data_mixed") and rep["data"]["onpolicy"]["share"] == 0.05
+    assert data.read_metadata(onpolicy)["settings"]["policy"]["sha256"] == hashlib.sha256(driver.read_bytes()).hexdigest()
+    assert sum(json.loads(x).get("policy_steps", 0) for x in (onpolicy / "attempts.jsonl").read_text().splitlines()) > 0
+    mixed = data.read_metadata(out / "data_mixed")["episodes"]
+    assert sorted((e["task"], e["seed"] // (10 * collect.ATTEMPTS_PER_TASK)) for e in mixed) == \
+        sorted((t, block) for t in TASKS for block in (0, 1))  # --seed 0: demonstrations, --seed 1: on-policy
+    import foretac
+    trained_on = {foretac.read_checkpoint(p)["extra"]["data"] for p in (out / "runs").rglob("seed*/last.pt")}
+    assert trained_on == {str(out / "data_mixed")}
     assert set(rep["runs"]["gate/seed0"]["eval"]) == {"normal", "low_light", "clutter"}
     assert set(rep["runs"]["foretac/seed1"]["eval"]) == {"normal"}
     for name in ("table1.md", "table2.md", "robustness.md", "failures.md"):
@@ -246,6 +260,7 @@ def test_bench_quick_preset_end_to_end_writes_every_report_file_and_resumes(tmp_
     assert sum(int(x.split("/")[1]) for c in cells for x in c if x != "–") == 2 * 4  # 2 seeds x 4 tasks x 1 trial
     t1 = (out / "table1.md").read_text()
     assert "(20/20)" in t1 and "`act`" in t1 and "scripted `tactile` teacher" in t1  # paper beside ours, experts
+    assert "collected with a `foretac` driver (seed 0) taking 5% of the steps" in t1
     assert "`concat`" in (out / "table2.md").read_text() and "`act`" not in (out / "table2.md").read_text()
     fm = json.loads((out / "forecast_mae.json").read_text())
     assert fm["paper_heldout_mae"] == 6.48e-3 and "foretac/seed0" in fm["runs"] and fm["figure"]["episode"]
