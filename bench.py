@@ -93,9 +93,14 @@ PRESETS = {
                     eval_sim=(("max_steps", {t: 60 for t in TASKS}),), overrides=("train.val_fraction=0.5",),
                     eval_workers=1,  # episodes of 60 steps: a worker process would take longer to start
                     onpolicy_share=0.05),  # a 4-step driver: the teacher mends only short, rare bursts of it
-    # The paper's protocol at the project's CPU size: 70 demonstrations a task, 20 trials a task.
+    # The paper's protocol at the project's CPU size: 70 demonstrations a task, 20 trials a task, on the
+    # recipe of the best three-seed result in results/ (2026-12-22: 75.8 %, trained from scratch): the
+    # exponential gripper spring with its command in the state, bf16, and the on-policy round at 25 %
+    # with a seed-2 driver.
     "paper": Preset(config="default.yaml", episodes=70, steps=12000, finetune_steps=4000, lora_rank=8, trials=20,
-                    headline_seeds=3),
+                    headline_seeds=3,
+                    sim=(("pose_scale", 0.0), ("grip_spring_scale", 0.004), ("grip_command_state", True)),
+                    overrides=("model.state_dim=8", "train.precision=bf16"), onpolicy_share=0.25, driver_seed=2),
 }
 
 

@@ -474,6 +474,23 @@ def test_bench_aggregates_seeds_by_mean_spread_and_pooled_interval():
     assert bench.seeds_for("vla", 5, preset) == [0, 1, 2, 3, 4]
 
 
+def test_every_preset_builds_its_configs_and_cell():
+    """The presets are code, not input: each one's configs (every variant, both protocols, the driver) and
+    its cell must build, with a state as wide as its cell gives and an on-policy round that halves evenly."""
+    import bench
+    import sim
+    for name, preset in bench.PRESETS.items():
+        cell = sim.config_from(dict(preset.sim))
+        for protocol in bench.PROTOCOLS:
+            for v in bench.VARIANTS:
+                cfg = bench.run_config(preset, v, protocol, preset.driver_seed, Path("base.pt"), "cpu")
+                assert cfg.model.state_dim == 7 + int(cell.grip_command_state), (name, v)
+        if preset.onpolicy_share:
+            assert 0 < preset.onpolicy_share <= 0.75 and preset.episodes % 2 == 0, name
+    paper = bench.PRESETS["paper"]
+    assert sim.config_from(dict(paper.sim)).grip_spring_scale == 0.004 and paper.onpolicy_share == 0.25
+
+
 def test_wilson_interval_known_values():
     lo, hi = evaluate.wilson(19, 20)
     assert lo == pytest.approx(0.7639, abs=1e-3) and hi == pytest.approx(0.9911, abs=1e-3)
