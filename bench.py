@@ -146,6 +146,7 @@ def train_or_reuse(data_dir: Path, run: Path, cfg: Config, progress: bool) -> tu
         if diff:
             raise UserError(f"'{run}' holds a run with other settings ({', '.join(diff)}); pass another --out, "
                             f"or the same preset, protocol and --set values to resume.")
+        train.check_same_episodes(ck, train.only_tasks(data.read_metadata(data_dir), cfg.train.tasks), run, data_dir)
         summary = _read_json(run / "summary.json")
         if ck["step"] >= cfg.train.steps and summary is not None:
             return summary, True
@@ -181,23 +182,39 @@ def run_experts(preset: Preset, conditions: Sequence[str], progress: bool) -> di
     return out
 
 
-def onpolicy_round(preset: Preset, out: Path, base: Path, cfg: Config, image_size: int, progress: bool) -> Path:
+def onpolicy_round(preset: Preset, out: Path, base: Path, cfg: Config, image_size: int,
+                   progress: bool) -> tuple[Path, dict]:
     """The on-policy round of step 1 (module docstring) on the demonstrations in `base`: train the driver,
     collect half the episodes a task with it driving `preset.onpolicy_share` of the steps, merge them with
     the first half of `base`'s. `cfg`: the driver's training config. Each part resumes or is reused like
-    the others. -> the merged folder."""
+    the others; a merged folder made from other sources is refused. -> (the merged folder, the round's
+    record for bench.json, with "reused": whether nothing had to run)."""
     half = preset.episodes // 2
     driver = out / "runs" / "driver"
     print(f"bench: the on-policy round's driver, foretac seed {preset.driver_seed} ({cfg.train.steps} steps) -> {driver}")
-    train_or_reuse(base, driver, cfg, progress)
+    summary, reused = train_or_reuse(base, driver, cfg, progress)
     onpolicy = out / "data_onpolicy"
     print(f"bench: {half} episodes a task with the driver taking {preset.onpolicy_share:.0%} of the steps -> {onpolicy}")
-    collect.collect(TASKS, half, onpolicy, workers=2, seed=1, progress=progress, sim_config=dict(preset.sim),
-                    image_size=image_size, policy=driver / "last.pt", policy_share=preset.onpolicy_share)
+    # Up to 10 attempts an episode: a burst the teacher cannot mend costs the attempt, not the round.
+    got = collect.collect(TASKS, half, onpolicy, workers=2, seed=1, progress=progress, sim_config=dict(preset.sim),
+                          image_size=image_size, policy=driver / "last.pt", policy_share=preset.onpolicy_share,
+                          max_attempts_factor=10)
     mixed = out / "data_mixed"
-    if not (mixed / data.META_NAME).is_file():  # merge_folders renames a whole folder into place, or nothing
+    sources = [data.read_metadata(f)["settings"] for f in (base, onpolicy)]
+    if (mixed / data.META_NAME).is_file():  # merge_folders renames a whole folder into place, or nothing
+        merged = data.read_metadata(mixed).get("settings", {}).get("merged", [])
+        if [(m.get("settings"), m.get("episodes")) for m in merged] != [(x, half) for x in sources]:
+            raise UserError(f"'{mixed}' was merged from other data than '{base}' and '{onpolicy}' hold now; "
+                            f"delete it and rerun to merge them again.")
+        merge_ran = False
+    else:
         data.merge_folders([base, onpolicy], mixed, episodes=half, sim_defaults=to_dict(sim.SimConfig()))
-    return mixed
+        merge_ran = True
+    record = {"share": preset.onpolicy_share, "driver_seed": preset.driver_seed, "episodes_per_task": half,
+              "driver": {"checkpoint": str(driver / "last.pt"), "config": dataclasses.asdict(cfg), "train": summary},
+              "collect": {t: {k: r[k] for k in ("episodes", "attempts", "failures")} for t, r in got["tasks"].items()},
+              "reused": reused and got["attempts_run"] == 0 and not merge_ran}
+    return mixed, record
 
 
 def bench(preset_name: str, out_dir: str | Path, protocol: str = "paper", train_seeds: int = 1,
@@ -251,11 +268,10 @@ def bench(preset_name: str, out_dir: str | Path, protocol: str = "paper", train_
     onpolicy = None
     if round_on:
         t0 = time.perf_counter()
-        data_dir = onpolicy_round(preset, out, Path(data_dir), driver_cfg, image_size, progress)
+        data_dir, onpolicy = onpolicy_round(preset, out, Path(data_dir), driver_cfg, image_size, progress)
         meta = check_data(data_dir)
-        onpolicy = {"share": preset.onpolicy_share, "driver": str(out / "runs" / "driver" / "last.pt"),
-                    "driver_seed": preset.driver_seed, "episodes_per_task": preset.episodes // 2}
-        report["wall_s"]["onpolicy"] = round(time.perf_counter() - t0, 1)
+        earlier = old.get("wall_s", {}).get("onpolicy") if old else None
+        report["wall_s"]["onpolicy"] = earlier if onpolicy["reused"] and earlier else round(time.perf_counter() - t0, 1)
     data_dir = Path(data_dir)
     report["data"] = {"folder": str(data_dir), "episodes": len(meta["episodes"]), "expert": meta.get("expert"),
                       "sim": meta.get("sim_config"), "onpolicy": onpolicy}

@@ -96,7 +96,8 @@ def record_attempt(env: Any, expert: Any, task: str, seed: int, teacher: str, ta
     (module docstring), up to the first step that fails the task. With `bursts` the policy drives some
     steps (`PolicyBursts`; their timing comes from the seed), the recorded actions stay the teacher's, and
     the episode dict also holds `policy_steps`, the number of steps the policy drove. `failure` says why an
-    unsuccessful attempt failed (the task's `info["failure"]`, or "not done in time"); None on success."""
+    unsuccessful attempt failed (the task's `info["failure"]`; "unknown" from an env that gives none); None
+    on success."""
     obs, info = env.reset(seed=seed)
     expert.reset()
     instruction = str(obs["instruction"])
@@ -140,7 +141,7 @@ def record_attempt(env: Any, expert: Any, task: str, seed: int, teacher: str, ta
             break
     ep = make_episode(frames, task=task, instruction=instruction, seed=seed, success=success, env="sim",
                       expert=teacher)
-    ep["failure"] = None if success else str(info.get("failure") or "not done in time")  # not saved: attempts.jsonl
+    ep["failure"] = None if success else str(info.get("failure") or "unknown")  # not saved: attempts.jsonl
     if bursts is not None:
         ep["policy_steps"] = policy_steps
     return ep

@@ -224,6 +224,15 @@ def validate(model: PolicyModule, ds: data.EpisodeDataset, cfg: Config, device: 
     return {f"val_{k}": v for k, v in sums.items() if k in ("loss", "action_loss", "forecast_loss", "forecast_mae")}
 
 
+def check_same_episodes(ck: dict, meta: dict, run: str | Path, data_dir: str | Path) -> None:
+    """A run continues or is reused only on the episodes it was trained on (its checkpoint's `data_seeds`,
+    the seeds of every episode of its data); a checkpoint from before they were stored is not checked."""
+    had = ck["extra"].get("data_seeds")
+    if had is not None and sorted(had) != sorted({int(e["seed"]) for e in meta["episodes"]}):
+        raise UserError(f"'{run}' was trained on other episodes than those in '{data_dir}'; pass the data folder it "
+                        f"was trained on, or a new --out folder.")
+
+
 def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool = False, stop_at: int | None = None,
           progress: bool = True) -> dict:
     """Train `cfg.model.variant` on the episodes in `data_dir`; checkpoints and logs go to `out_dir`.
@@ -261,6 +270,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
         if diff:
             raise UserError(f"cannot resume '{last_path}': its config differs in {', '.join(diff)}; "
                             f"use the same config and --set values, or a new --out folder.")
+        check_same_episodes(ck, meta, out, data_dir)
         normalizer = data.Normalizer.from_state_dict(ck["normalizer"])
     else:
         if last_path.exists() or snapshot_steps(out):

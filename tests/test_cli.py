@@ -100,8 +100,7 @@ def test_collect_with_a_policy_records_its_steps_and_resumes_only_with_the_same(
     attempts = [json.loads(line) for line in (out / "attempts.jsonl").read_text().splitlines()]
     assert len(attempts) == 3 and all(0 < a["policy_steps"] < a["steps"] for a in attempts)
     import tasks  # each failed attempt says why, in the task's own words
-    reasons = tasks.PegTask.FAILURES + ("not done in time",)
-    assert all(a["failure"] in reasons for a in attempts) and sum(meta["tasks"]["peg"]["failures"].values()) == 3
+    assert all(a["failure"] in tasks.PegTask.FAILURES for a in attempts) and sum(meta["tasks"]["peg"]["failures"].values()) == 3
     assert cli.main(args + ["--policy-share", "0.3"]) == 2
     assert "policy=" in capsys.readouterr().err
 
@@ -246,8 +245,10 @@ def test_bench_quick_preset_end_to_end_writes_every_report_file_and_resumes(tmp_
     assert sorted((e["task"], e["seed"] // (10 * collect.ATTEMPTS_PER_TASK)) for e in mixed) == \
         sorted((t, block) for t in TASKS for block in (0, 1))  # --seed 0: demonstrations, --seed 1: on-policy
     import foretac
-    trained_on = {foretac.read_checkpoint(p)["extra"]["data"] for p in (out / "runs").rglob("seed*/last.pt")}
-    assert trained_on == {str(out / "data_mixed")}
+    trained_on = {p.parent.name: foretac.read_checkpoint(p)["extra"]["data"] for p in (out / "runs").rglob("last.pt")}
+    assert trained_on.pop("driver") == str(out / "data") and "base_vla" in trained_on
+    assert set(trained_on.values()) == {str(out / "data_mixed")}
+    assert rep["data"]["onpolicy"]["driver"]["train"]["step"] == 4 and not rep["data"]["onpolicy"]["reused"]
     assert set(rep["runs"]["gate/seed0"]["eval"]) == {"normal", "low_light", "clutter"}
     assert set(rep["runs"]["foretac/seed1"]["eval"]) == {"normal"}
     for name in ("table1.md", "table2.md", "robustness.md", "failures.md"):
@@ -267,13 +268,23 @@ def test_bench_quick_preset_end_to_end_writes_every_report_file_and_resumes(tmp_
     for png in ("robustness.png", "forecast.png"):
         assert (out / png).read_bytes()[:4] == b"\x89PNG"
     stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*.pt")}
-    episodes = {p: p.read_text() for p in out.rglob("episodes.jsonl")}
+    episodes = {p: p.read_text() for p in out.rglob("*.jsonl")}  # evaluations' episodes, collections' attempts
+    merged = (out / "data_mixed" / "meta.json").read_text()
     assert cli.main(["bench", "--preset", "quick", "--out", str(out), "--no-progress"]) == 0  # resume: nothing redone
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*.pt")} == stamps
-    assert {p: p.read_text() for p in out.rglob("episodes.jsonl")} == episodes
+    assert {p: p.read_text() for p in out.rglob("*.jsonl")} == episodes
+    assert (out / "data_mixed" / "meta.json").read_text() == merged
+    again = json.loads((out / "bench.json").read_text())
+    assert again["data"]["onpolicy"]["reused"] and again["wall_s"]["onpolicy"] == rep["wall_s"]["onpolicy"]
     capsys.readouterr()
     assert cli.main(["bench", "--preset", "quick", "--out", str(out), "--set", "train.lr=1e-3", "--no-progress"]) == 2
     assert "other settings" in capsys.readouterr().err
+    # a merged folder whose sources are not those the round has now is refused, not trained on
+    meta = json.loads((out / "data_mixed" / "meta.json").read_text())
+    meta["settings"]["merged"][1]["settings"]["policy"]["sha256"] = "0" * 64
+    (out / "data_mixed" / "meta.json").write_text(json.dumps(meta))
+    assert cli.main(["bench", "--preset", "quick", "--out", str(out), "--no-progress"]) == 2
+    assert "was merged from other data" in capsys.readouterr().err
 
 
 def test_export_keeps_what_a_rollout_needs_and_drops_the_rest(trained, tmp_path, capsys):

@@ -31,8 +31,9 @@ IMG = 8  # image size of the fake env
 class FakeEnv:
     max_steps = 40
 
-    def __init__(self, task: str, condition: str = "normal", image_size: int = IMG, fail_every: int = 4):
-        self.task, self.image_size, self.fail_every = task, image_size, fail_every
+    def __init__(self, task: str, condition: str = "normal", image_size: int = IMG, fail_every: int = 4,
+                 reason: str | None = "fake slip"):
+        self.task, self.image_size, self.fail_every, self.reason = task, image_size, fail_every, reason
         self.resets = 0
 
     def _obs(self) -> dict:
@@ -55,7 +56,7 @@ class FakeEnv:
         done = self.t >= self.length
         success = done and self.seed % self.fail_every != 1 % self.fail_every
         return self._obs(), 0.0, done, False, {"success": success,
-                                               "failure": "fake slip" if done and not success else None}
+                                               "failure": self.reason if done and not success else None}
 
     def close(self) -> None:
         pass
@@ -80,7 +81,7 @@ def fake_factory(task: str, condition: str, image_size: int):
 
 
 def failing_factory(task: str, condition: str, image_size: int):
-    env = FakeEnv(task, condition, image_size, fail_every=1)  # every seed fails
+    env = FakeEnv(task, condition, image_size, fail_every=1, reason=None)  # every seed fails, saying nothing
     return env, FakeExpert(env)
 
 
@@ -460,6 +461,7 @@ def test_collect_does_not_depend_on_workers(tmp_path, collected):
 def test_collect_gives_up_with_a_clear_message(tmp_path):
     with pytest.raises(UserError, match="succeeded in only 0 of 6 attempts on task 'peg'"):
         run_collect(tmp_path / "d", episodes=2, tasks=("peg",), factory=failing_factory)
+    assert json.loads((tmp_path / "d" / "meta.json").read_text())["tasks"]["peg"]["failures"] == {"unknown": 6}
     with pytest.raises(UserError, match="unknown task 'nope'"):
         run_collect(tmp_path / "e", tasks=("nope",))
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -154,6 +155,14 @@ def test_resume_refuses_a_different_config(dataset, tmp_path):
         train.train(dataset, tmp_path / "r", smoke_cfg("train.steps=4", "model.variant=vla"), resume=True, progress=False)
     with pytest.raises(UserError, match="does not exist"):
         train.train(dataset, tmp_path / "none", smoke_cfg(), resume=True, progress=False)
+    # the same config on other episodes: a copy of the data without its last episode
+    fewer = tmp_path / "fewer"
+    shutil.copytree(dataset, fewer)
+    meta = data.read_metadata(fewer)
+    data.write_metadata(fewer, meta | {"episodes": meta["episodes"][:-1]})
+    with pytest.raises(UserError, match="other episodes"):
+        train.train(fewer, tmp_path / "r", smoke_cfg("train.steps=4"), resume=True, progress=False)
+    train.train(dataset, tmp_path / "r", smoke_cfg("train.steps=4"), resume=True, progress=False)  # its own data
 
 
 def test_bf16_training_runs_its_products_in_bf16_and_keeps_the_weights_fp32(dataset, tmp_path):
