@@ -879,7 +879,7 @@ def test_shipped_checkpoint_loads_with_its_config_and_drives_the_cell(tmp_path):
             obs, *_ = env.step(a)
     finally:
         env.close()
-    assert len(policy.forecasts) == 3  # queried at steps 0, 10, 20
+    assert len(policy.forecasts) == len(range(0, 25, policy.replan))  # one forecast per query, every replan steps
 
 
 def test_trained_sim_settings_reads_what_the_checkpoint_stored():
