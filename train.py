@@ -224,11 +224,16 @@ def validate(model: PolicyModule, ds: data.EpisodeDataset, cfg: Config, device: 
     return {f"val_{k}": v for k, v in sums.items() if k in ("loss", "action_loss", "forecast_loss", "forecast_mae")}
 
 
+def episode_seeds(meta: dict) -> list[int]:
+    """The seeds of every episode in a data folder's metadata: a checkpoint's `data_seeds`."""
+    return sorted({int(e["seed"]) for e in meta["episodes"]})
+
+
 def check_same_episodes(ck: dict, meta: dict, run: str | Path, data_dir: str | Path) -> None:
     """A run continues or is reused only on the episodes it was trained on (its checkpoint's `data_seeds`,
     the seeds of every episode of its data); a checkpoint from before they were stored is not checked."""
     had = ck["extra"].get("data_seeds")
-    if had is not None and sorted(had) != sorted({int(e["seed"]) for e in meta["episodes"]}):
+    if had is not None and sorted(had) != episode_seeds(meta):
         raise UserError(f"'{run}' was trained on other episodes than those in '{data_dir}'; pass the data folder it "
                         f"was trained on, or a new --out folder.")
 
@@ -312,7 +317,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
     rollout_model = model if ema is None else ema.model  # the weights validation, best.pt and rollouts use
     ddp = torch.nn.parallel.DistributedDataParallel(model) if dist.enabled else model
     norm_state = normalizer.state_dict()
-    data_seeds = sorted({int(e["seed"]) for e in meta["episodes"]})
+    data_seeds = episode_seeds(meta)
 
     def saved_extra() -> dict:
         return {"best_val": best, "variant": m.variant, "data": str(data_dir), "data_seeds": data_seeds,
