@@ -89,7 +89,9 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
                                    "into a new folder that `train` reads, e.g. for DAgger's aggregation.")
     p.add_argument("--data", required=True, help="comma-separated data folders written by `collect`")
     p.add_argument("--out", required=True, help="the new folder (must not exist, or be empty)")
-    p.add_argument("--episodes", type=int, default=None, help="per task from each folder, its first by seed (default: all)")
+    p.add_argument("--episodes", default=None,
+                   help="per task from each folder, its first by seed: one count for all, or one per folder as "
+                        "35,12,12 (default: all)")
     p.set_defaults(func=cmd_merge)
 
     p = sub.add_parser("train", help="train a variant on collected demonstrations",
@@ -250,7 +252,15 @@ def cmd_merge(args: argparse.Namespace) -> int:
     import sim
     from common import to_dict
 
-    meta = data.merge_folders([f for f in args.data.split(",") if f], args.out, args.episodes,
+    counts = None
+    if args.episodes is not None:
+        try:
+            counts = [int(n) for n in args.episodes.split(",")]
+        except ValueError:
+            raise UserError(f"--episodes must be a whole number or comma-separated whole numbers such as 35,12,12, "
+                            f"got '{args.episodes}'.") from None
+    meta = data.merge_folders([f for f in args.data.split(",") if f], args.out,
+                              counts[0] if counts and len(counts) == 1 else counts,
                               sim_defaults=to_dict(sim.SimConfig()))
     tasks = sorted({e["task"] for e in meta["episodes"]})
     print(format_table(["task"] + [f"from {m['folder']}" for m in meta["settings"]["merged"]],

@@ -274,10 +274,11 @@ MERGE_KEYS = ("env", "fps", "image_size", "n_cams", "state_dim", "action_dim", "
               "sim_config", "expert")
 
 
-def merge_folders(sources: Sequence[str | os.PathLike], out: str | os.PathLike, episodes: int | None = None,
-                  sim_defaults: dict | None = None) -> dict:
+def merge_folders(sources: Sequence[str | os.PathLike], out: str | os.PathLike,
+                  episodes: int | Sequence[int] | None = None, sim_defaults: dict | None = None) -> dict:
     """One data folder `out` from the episodes of several (DAgger's aggregation: demonstrations plus
-    `collect --policy` episodes); `episodes` per task from each source (its first ones by seed), or all.
+    `collect --policy` episodes); `episodes` per task from each source (its first ones by seed), one count
+    for every source or one per source (e.g. 35 demonstrations and 12 from each of three drivers), or all.
 
     The episode files are hard-linked where the file system allows, else copied, into a temporary folder
     renamed onto `out` when whole; its meta.json lists for each episode the source it came from, and its `settings` name every source's. Sources
@@ -294,8 +295,12 @@ def merge_folders(sources: Sequence[str | os.PathLike], out: str | os.PathLike, 
     for m in metas:
         if isinstance(m.get("sim_config"), dict) and sim_defaults:
             m["sim_config"] = json.loads(json.dumps({**sim_defaults, **m["sim_config"]}))
-    if episodes is not None and episodes < 1:
-        raise UserError(f"--episodes must be >= 1, got {episodes}.")
+    counts = [episodes] * len(sources) if episodes is None or isinstance(episodes, int) else list(episodes)
+    if len(counts) != len(sources):
+        raise UserError(f"--episodes gives {len(counts)} counts for {len(sources)} data folders; give one count, "
+                        f"or one per folder in the order of --data.")
+    if any(n is not None and n < 1 for n in counts):
+        raise UserError(f"--episodes must be >= 1, got {','.join(str(n) for n in counts)}.")
     first = metas[0]
     for m in metas[1:]:
         for k in MERGE_KEYS:
@@ -310,13 +315,13 @@ def merge_folders(sources: Sequence[str | os.PathLike], out: str | os.PathLike, 
                                 f"merge only folders collected on the same cell with the same teacher.")
     tasks = sorted({e["task"] for m in metas for e in m["episodes"]})
     chosen: list[tuple[int, dict]] = []  # (source index, episode entry)
-    for i, m in enumerate(metas):
+    for i, (m, n) in enumerate(zip(metas, counts)):
         for task in tasks:
             eps = sorted((e for e in m["episodes"] if e["task"] == task), key=lambda e: e["seed"])
-            if episodes is not None and len(eps) < episodes:
-                raise UserError(f"'{m['folder']}' holds {len(eps)} episodes of {task}, fewer than --episodes "
-                                f"{episodes}; ask for fewer or collect more.")
-            chosen += [(i, e) for e in eps[:episodes]]
+            if n is not None and len(eps) < n:
+                raise UserError(f"'{m['folder']}' holds {len(eps)} episodes of {task}, fewer than the {n} asked "
+                                f"of it (--episodes); ask for fewer or collect more.")
+            chosen += [(i, e) for e in eps[:n]]
     names = [e["file"] for _, e in chosen]
     clash = sorted({n for n in names if names.count(n) > 1})
     if clash:
@@ -343,7 +348,7 @@ def merge_folders(sources: Sequence[str | os.PathLike], out: str | os.PathLike, 
         meta = {k: first.get(k) for k in ("format_version", *MERGE_KEYS) if k != "expert"}
         meta.update(finished=True, tasks={},
                     settings={"env": first.get("env"), "merged": [{"folder": m["folder"], "settings": m.get("settings"),
-                                                                    "episodes": episodes} for m in metas]},
+                                                                    "episodes": n} for m, n in zip(metas, counts)]},
                     episodes=sorted(({**e, "source": i} for i, e in chosen), key=lambda e: (e["task"], e["seed"])))
         write_metadata(tmp, meta)
         os.replace(tmp, out)  # onto a missing or empty folder

@@ -190,6 +190,8 @@ def test_user_errors_exit_2_with_one_sentence(dataset, trained, tmp_path, capsys
           str(tmp_path / "o")], "--policy-share"),
         (["merge", "--data", f"{dataset},{tmp_path / 'missing'}", "--out", str(tmp_path / "o")], "missing"),
         (["merge", "--data", f"{dataset},{dataset}", "--out", str(tmp_path / "o")], "twice"),
+        (["merge", "--data", f"{dataset},{dataset}", "--episodes", "3,x", "--out", str(tmp_path / "o")],
+         "comma-separated whole numbers"),
         (["collect", "--tasks", "peg", "--episodes", "1", "--policy-share", "0.1", "--out", str(tmp_path / "o")],
          "--policy CKPT"),
         (["bench", "--preset", "quick", "--data", str(dataset), "--set", "train.steps=0", "--out", str(tmp_path / "o")],

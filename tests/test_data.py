@@ -797,7 +797,11 @@ def test_merge_takes_the_first_episodes_of_each_folder_and_refuses_what_does_not
             assert [e["file"] for e in got] == [e["file"] for e in first]
             for e in got:
                 assert (tmp_path / "ab" / e["file"]).read_bytes() == (folder / e["file"]).read_bytes()
-    assert [m["folder"] for m in meta["settings"]["merged"]] == [str(a), str(b)]
+    assert [(m["folder"], m["episodes"]) for m in meta["settings"]["merged"]] == [(str(a), 2), (str(b), 2)]
+    uneven = data.merge_folders([a, b], tmp_path / "a3b1", episodes=[3, 1])  # a count per source
+    for task in ("peg", "chip"):
+        assert [sum(e["task"] == task and e["source"] == i for e in uneven["episodes"]) for i in (0, 1)] == [3, 1]
+    assert [m["episodes"] for m in uneven["settings"]["merged"]] == [3, 1]
     train_files, val_files = data.split_episodes(meta, 0.25, seed=0)
     assert len(train_files) + len(val_files) == 8
     other = tmp_path / "other"
@@ -806,8 +810,11 @@ def test_merge_takes_the_first_episodes_of_each_folder_and_refuses_what_does_not
     shutil.copytree(a, twin)
     for sources, kw, match in (([a], {}, "at least two"), ([a, a], {}, "one data folder twice"),
                                ([a, twin], {}, "share the episode file"),
-                               ([a, other], {}, "image_size=16"), ([a, b], {"episodes": 4}, "fewer than --episodes 4"),
-                               ([a, b], {"episodes": 0}, "--episodes must be >= 1")):
+                               ([a, other], {}, "image_size=16"), ([a, b], {"episodes": 4}, "fewer than the 4 asked"),
+                               ([a, b], {"episodes": [1, 4]}, "fewer than the 4 asked"),
+                               ([a, b], {"episodes": [2]}, "1 counts for 2 data folders"),
+                               ([a, b], {"episodes": 0}, "--episodes must be >= 1"),
+                               ([a, b], {"episodes": [2, 0]}, "--episodes must be >= 1, got 2,0")):
         with pytest.raises(UserError, match=match):
             data.merge_folders(sources, tmp_path / "bad", **kw)
     with pytest.raises(UserError, match="not an empty folder"):
