@@ -40,7 +40,11 @@ DEMO = {  # a setting small enough for a few CPU minutes that still runs every s
     "variant": "foretac",
     # Objects and start poses at their nominal places (the hidden variables still change every episode):
     # finding objects offset by the full task's 2-4 cm from 64-pixel images takes more demonstrations.
-    "sim": {"pose_scale": 0.0},
+    # The gripper's exponential spring and its command in the state are the paper-size recipe's cell
+    # (results/README.md, 2026-12-21 (afternoon)): a light chip's hold-to-break window is wider in command.
+    "sim": {"pose_scale": 0.0, "grip_spring_scale": 0.004, "grip_command_state": True},
+    # the 8-dim state that the command adds; bf16 autocast, 1.29x faster on a 2-core CPU
+    "overrides": ("model.state_dim=8", "train.precision=bf16"),
     "workers": None,  # evaluation episodes at a time (None: evaluate.auto_workers, 2 on a 2-core CPU)
 }
 
@@ -67,6 +71,7 @@ def demo(out_dir: str | Path, device: str = "auto", settings: dict | None = None
     """collect -> train -> eval on a small built-in setting (`DEMO`, updated by `settings`); every
     stage resumes if rerun. -> the evaluation results."""
     s = {**DEMO, **(settings or {})}
+    s["overrides"] = (*DEMO["overrides"], *(settings or {}).get("overrides", ()))  # later ones win
     out = output_dir(out_dir, "demo")
     t0 = time.perf_counter()
     print(f"[1/3] collecting {s['episodes']} {s['expert']} demonstrations per task for {', '.join(s['tasks'])} "
@@ -76,7 +81,7 @@ def demo(out_dir: str | Path, device: str = "auto", settings: dict | None = None
     run = out / s["variant"]
     cfg = load_config(Path(__file__).with_name("configs") / "default.yaml",
                       [f"model.variant={s['variant']}", f"train.steps={s['steps']}", f"device={device}",
-                       *s.get("overrides", ())])
+                       *s["overrides"]])
     print(f"[2/3] training {s['variant']} for {s['steps']} steps -> {run}")
     last = run / "last.pt"
     resume = last.exists()

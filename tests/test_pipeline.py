@@ -844,16 +844,20 @@ def test_policy_keeps_tactile_history_and_executes_the_chunk_in_order(dataset, t
 
 @pytest.mark.slow
 def test_demo_runs_every_stage_with_its_sim_settings(tmp_path):
-    """pipeline.demo on a tiny setting: the demo's sim settings reach collection and evaluation."""
+    """pipeline.demo on a tiny setting: the demo's sim settings reach collection and evaluation, and its
+    overrides the training config beside the caller's."""
     settings = {"tasks": ("peg",), "episodes": 1, "steps": 2, "trials": 1, "workers": 1,
                 "overrides": ["model.width=32", "model.expert_width=32", "model.n_heads=2", "train.batch_size=4",
                               "train.warmup_steps=1", "train.val_every=2", "train.ckpt_every=2"]}
     res = pipeline.demo(tmp_path, device="cpu", settings=settings, progress=False)
     meta = json.loads((tmp_path / "data" / "meta.json").read_text())
-    assert meta["sim_config"]["pose_scale"] == pipeline.DEMO["sim"]["pose_scale"]
     assert res["tasks"]["peg"]["trials"] == 1
     ck = foretac.read_checkpoint(tmp_path / "foretac" / "last.pt")
-    assert json.loads(ck["extra"]["sim_config"])["pose_scale"] == pipeline.DEMO["sim"]["pose_scale"]
+    for key, value in pipeline.DEMO["sim"].items():
+        assert meta["sim_config"][key] == value
+        assert json.loads(ck["extra"]["sim_config"])[key] == value
+    assert ck["config"]["model"]["state_dim"] == 8 and ck["config"]["train"]["precision"] == "bf16"
+    assert ck["config"]["model"]["width"] == 32
 
 
 @pytest.mark.slow
