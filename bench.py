@@ -95,12 +95,12 @@ PRESETS = {
                     onpolicy_share=0.05),  # a 4-step driver: the teacher mends only short, rare bursts of it
     # The paper's protocol at the project's CPU size: 70 demonstrations a task, 20 trials a task, on the
     # recipe of the best three-seed result in results/ (2026-12-22: 75.8 %, trained from scratch): the
-    # exponential gripper spring with its command in the state, bf16, and the on-policy round at 25 %
-    # with a seed-2 driver.
+    # exponential gripper spring with its command in the state, bf16 where the CPU multiplies it natively
+    # (fp32 elsewhere: `train.resolve_precision`), and the on-policy round at 25 % with a seed-2 driver.
     "paper": Preset(config="default.yaml", episodes=70, steps=12000, finetune_steps=4000, lora_rank=8, trials=20,
                     headline_seeds=3,
                     sim=(("pose_scale", 0.0), ("grip_spring_scale", 0.004), ("grip_command_state", True)),
-                    overrides=("model.state_dim=8", "train.precision=bf16"), onpolicy_share=0.25, driver_seed=2),
+                    overrides=("model.state_dim=8", "train.precision=auto"), onpolicy_share=0.25, driver_seed=2),
 }
 
 

@@ -259,9 +259,11 @@ class TrainConfig:
     init: str | None = None  # checkpoint to initialize from (e.g. a trained `vla`), LoRA applies on top
     tasks: tuple[str, ...] = ()  # train on these tasks' episodes of the data folder only (all when empty):
     #   one task alone, or two, as the diagnosis of what sharing one model costs (results/)
-    precision: Literal["fp32", "bf16"] = "fp32"  # bf16: the training step's matrix products in bfloat16
-    #   (torch.autocast; weights, optimizer, validation and rollouts stay fp32, attention too on a CPU).
-    #   Faster only where the CPU or GPU multiplies bf16 natively; `python cli.py speed` measures both
+    precision: Literal["fp32", "bf16", "auto"] = "fp32"  # bf16: the training step's matrix products in
+    #   bfloat16 (torch.autocast; weights, optimizer, validation and rollouts stay fp32, attention too on a
+    #   CPU). Faster only where the CPU or GPU multiplies bf16 natively, and up to 10x slower where it does
+    #   not (an AVX2-only CPU); auto picks bf16 only there (`train.resolve_precision`). `cli.py speed`
+    #   measures both
 
     def __post_init__(self) -> None:
         bad = []
@@ -271,8 +273,8 @@ class TrainConfig:
             bad.append(f"batch_size {self.batch_size} must lie in 1..{MAX_BATCH} (per process; the default is 32)")
         if not 0 <= self.seed < SEED_LIMIT:
             bad.append(f"seed {self.seed} must lie in 0..{SEED_LIMIT - 1}")
-        if self.precision not in ("fp32", "bf16"):
-            bad.append(f"precision {self.precision!r} must be 'fp32' or 'bf16'")
+        if self.precision not in ("fp32", "bf16", "auto"):
+            bad.append(f"precision {self.precision!r} must be 'fp32', 'bf16' or 'auto'")
         if not 0.0 <= self.val_fraction < 1.0:
             bad.append(f"val_fraction {self.val_fraction} must lie in [0, 1)")
         if not (math.isfinite(self.lr) and 0.0 < self.lr <= 1.0):

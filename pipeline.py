@@ -43,8 +43,9 @@ DEMO = {  # a setting small enough for a few CPU minutes that still runs every s
     # The gripper's exponential spring and its command in the state are the paper-size recipe's cell
     # (results/README.md, 2026-12-21 (afternoon)): a light chip's hold-to-break window is wider in command.
     "sim": {"pose_scale": 0.0, "grip_spring_scale": 0.004, "grip_command_state": True},
-    # the 8-dim state that the command adds; bf16 autocast, 1.29x faster on a 2-core CPU
-    "overrides": ("model.state_dim=8", "train.precision=bf16"),
+    # the 8-dim state that the command adds; bf16 autocast where the CPU multiplies bf16 natively (1.29x
+    # faster on a 2-core AMD EPYC with AVX512-BF16), fp32 elsewhere (bf16 was 9x slower on an AVX2-only one)
+    "overrides": ("model.state_dim=8", "train.precision=auto"),
     "workers": None,  # evaluation episodes at a time (None: evaluate.auto_workers, 2 on a 2-core CPU)
 }
 
@@ -120,7 +121,9 @@ def speed(config: str | Path, device: str = "auto", steps: int = 30, latency_cal
     params = train.trainable_parameters(model)
     gen = torch.Generator(device=dev).manual_seed(0)
 
-    def step(batch: dict, precision: str = tc.precision) -> None:
+    precision = train.resolve_precision(tc.precision, dev)
+
+    def step(batch: dict, precision: str = precision) -> None:
         with train.autocast(dev, precision):
             loss, _ = model.loss(batch, 0.9, generator=gen)  # past the switch: the full forecast path runs
         opt.zero_grad(set_to_none=True)
@@ -152,7 +155,7 @@ def speed(config: str | Path, device: str = "auto", steps: int = 30, latency_cal
         # Model-only and pipeline steps alternate, so that a slow spell of a shared machine slows both
         # and their ratio stays meaningful.
         model_only, pipe, other = [], [], []
-        other_precision = "bf16" if tc.precision == "fp32" else "fp32"  # the alternative, for their ratio
+        other_precision = "bf16" if precision == "fp32" else "fp32"  # the alternative, for their ratio
         timed(lambda: step(synth, other_precision), 3)  # its warm-up
         for _ in range(steps):
             model_only += timed(lambda: step(synth), 1)
@@ -172,11 +175,11 @@ def speed(config: str | Path, device: str = "auto", steps: int = 30, latency_cal
     res = {
         "device": str(dev), "torch_threads": torch.get_num_threads(), "variant": m.variant, "batch_size": B,
         "params": model.num_params(),
-        "train_precision": tc.precision,
+        "train_precision": precision, "native_bf16": train.native_bf16(dev),
         "train_samples_per_s_model_only": round(B / med(model_only), 1),
         f"train_samples_per_s_model_only_{other_precision}": round(B / med(other), 1),
         # the fp32 step's time over the bf16 one's
-        "bf16_speedup": round((med(model_only) / med(other)) ** (1 if tc.precision == "fp32" else -1), 3),
+        "bf16_speedup": round((med(model_only) / med(other)) ** (1 if precision == "fp32" else -1), 3),
         "train_samples_per_s_pipeline": round(B / med(pipe), 1),
         "pipeline_over_model_only": round(med(model_only) / med(pipe), 3),
         "data_loading_ms_per_batch": round(1000 * med(load), 2),

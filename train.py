@@ -83,6 +83,24 @@ def to_device(batch: dict, device: torch.device) -> dict:
     return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
 
 
+def native_bf16(device: torch.device) -> bool:
+    """Whether `device` multiplies bfloat16 natively: a CUDA GPU that supports it, or a CPU with AVX512-BF16
+    or AMX instructions. Elsewhere (an AVX2-only CPU) bf16 products are emulated, several times slower than fp32."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    if device.type == "cpu":
+        probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")  # torch.cpu's instruction probes
+        return any(getattr(torch.cpu, name, lambda: False)() for name in probes)
+    return False
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """`TrainConfig.precision` -> the precision the step runs in: 'auto' is bf16 where `native_bf16`, else fp32."""
+    if precision == "auto":
+        return "bf16" if native_bf16(device) else "fp32"
+    return precision
+
+
 def autocast(device: torch.device, precision: str) -> torch.autocast:
     """The training step's precision (`TrainConfig.precision`): bf16 runs the matrix products of the forward
     pass, and so of its backward, in bfloat16; the weights and their gradients stay fp32."""
@@ -250,6 +268,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
 
     device = foretac.resolve_device(cfg.device)
     tc, m = cfg.train, cfg.model
+    precision = resolve_precision(tc.precision, device)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out '{out}' is a file; pass a folder for the run's checkpoints and log.")
@@ -276,6 +295,11 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
             raise UserError(f"cannot resume '{last_path}': its config differs in {', '.join(diff)}; "
                             f"use the same config and --set values, or a new --out folder.")
         check_same_episodes(ck, meta, out, data_dir)
+        was = ck["extra"].get("precision", foretac.checkpoint_config(ck).train.precision)
+        if was != precision:
+            raise UserError(f"cannot resume '{last_path}': it was trained in {was} and train.precision="
+                            f"{tc.precision} runs in {precision} on this {device.type}; resume where it ran, "
+                            f"or start a new --out folder.")
         normalizer = data.Normalizer.from_state_dict(ck["normalizer"])
     else:
         if last_path.exists() or snapshot_steps(out):
@@ -296,6 +320,9 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
     if dist.enabled and dist.main:
         dist.barrier()
 
+    if dist.main and tc.precision == "auto":
+        print(f"train.precision=auto: {precision} (this {device.type} "
+              f"{'multiplies bf16 natively' if precision == 'bf16' else 'has no native bf16 products'})")
     torch.manual_seed(tc.seed)  # parameter initialization
     model = foretac.build_model(cfg)
     if tc.init and ck is None:
@@ -322,7 +349,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
     def saved_extra() -> dict:
         return {"best_val": best, "variant": m.variant, "data": str(data_dir), "data_seeds": data_seeds,
                 "sim_config": json.dumps(meta.get("sim_config")), "condition": str(meta.get("condition")),
-                "expert": meta["expert"],
+                "expert": meta["expert"], "precision": precision,
                 "train_files": [str(f) for f in train_files], "val_files": [str(f) for f in val_files]}
 
     def save(path: Path, at: int) -> None:
@@ -350,7 +377,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
             t0 = time.perf_counter()
             batch = to_device(train_ds.get_batch(next(batches)), device)
             t_data = time.perf_counter() - t0
-            with autocast(device, tc.precision):
+            with autocast(device, precision):
                 loss, metrics = ddp(batch, frac, gen)  # == model.loss(...); through DDP when distributed
             if not dist.all_finite(loss):
                 raise UserError(f"the loss became {loss.item()} at step {step}; the last good checkpoint "
@@ -403,7 +430,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
     dist.check_in_sync(model)
     wall = time.perf_counter() - t_start
     summary = {"variant": m.variant, "step": step, "steps": tc.steps, "wall_s": round(wall, 1),
-               "world_size": dist.world, "global_batch": tc.batch_size * dist.world,
+               "precision": precision, "world_size": dist.world, "global_batch": tc.batch_size * dist.world,
                "samples_per_s": round(samples / max(wall, 1e-9), 1), "train_episodes": len(train_files),
                "val_episodes": len(val_files), **{k: round(v, 6) for k, v in last_metrics.items()},
                **{k: round(v, 6) for k, v in val.items()}, "last": str(last_path),

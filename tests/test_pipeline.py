@@ -196,6 +196,31 @@ def test_bf16_training_runs_its_products_in_bf16_and_keeps_the_weights_fp32(data
         train.train(dataset, tmp_path / "b", smoke_cfg("train.steps=4"), resume=True, progress=False)
 
 
+def test_auto_precision_is_bf16_only_where_the_cpu_multiplies_it_natively(dataset, tmp_path, monkeypatch, capsys):
+    """train.precision=auto: bf16 on a CPU with AVX512-BF16 or AMX, fp32 on one without (where bf16 products
+    are emulated, several times slower); the run records what it ran in, and a resume on a machine that
+    resolves auto otherwise is refused rather than mixing precisions within one run."""
+    cpu = torch.device("cpu")
+    for bf16_isa, amx, want in ((False, False, "fp32"), (True, False, "bf16"), (False, True, "bf16")):
+        monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda v=bf16_isa: v)
+        monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda v=amx: v)
+        assert train.resolve_precision("auto", cpu) == want
+        assert train.resolve_precision("fp32", cpu) == "fp32" and train.resolve_precision("bf16", cpu) == "bf16"
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: True)
+    cfg = smoke_cfg("train.steps=4", "train.precision=auto")
+    summary = train.train(dataset, tmp_path / "a", cfg, stop_at=2, progress=False)
+    assert summary["precision"] == "bf16" and "auto: bf16" in capsys.readouterr().out
+    assert foretac.read_checkpoint(tmp_path / "a" / "last.pt")["extra"]["precision"] == "bf16"
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)  # another machine
+    with pytest.raises(UserError, match="trained in bf16 .* runs in fp32"):
+        train.train(dataset, tmp_path / "a", cfg, resume=True, progress=False)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: True)
+    assert train.train(dataset, tmp_path / "a", cfg, resume=True, progress=False)["step"] == 4
+    with pytest.raises(UserError, match="'fp32', 'bf16', 'auto'"):
+        smoke_cfg("train.precision=fp16")
+
+
 def test_speed_measures_both_precisions_in_one_run():
     res = pipeline.speed(SMOKE, steps=2, latency_calls=2, sim_steps=20)
     assert res["train_precision"] == "fp32" and res["train_samples_per_s_model_only_bf16"] > 0
@@ -856,7 +881,8 @@ def test_demo_runs_every_stage_with_its_sim_settings(tmp_path):
     for key, value in pipeline.DEMO["sim"].items():
         assert meta["sim_config"][key] == value
         assert json.loads(ck["extra"]["sim_config"])[key] == value
-    assert ck["config"]["model"]["state_dim"] == 8 and ck["config"]["train"]["precision"] == "bf16"
+    assert ck["config"]["model"]["state_dim"] == 8 and ck["config"]["train"]["precision"] == "auto"
+    assert ck["extra"]["precision"] == train.resolve_precision("auto", torch.device("cpu"))
     assert ck["config"]["model"]["width"] == 32
 
 
