@@ -142,10 +142,12 @@ def train_or_reuse(data_dir: Path, run: Path, cfg: Config, progress: bool) -> tu
     last = run / "last.pt"
     if last.exists():
         ck = foretac.read_checkpoint(last)
-        diff = config_diff(foretac.checkpoint_config(ck), cfg, ("model", "train"))
+        diff = [k for k in config_diff(foretac.checkpoint_config(ck), cfg, ("model", "train"))
+                if k not in train.RESUME_MAY_CHANGE]
         if diff:
             raise UserError(f"'{run}' holds a run with other settings ({', '.join(diff)}); pass another --out, "
                             f"or the same preset, protocol and --set values to resume.")
+        train.check_same_precision(ck, cfg, foretac.resolve_device(cfg.device), run)
         train.check_same_episodes(ck, train.only_tasks(data.read_metadata(data_dir), cfg.train.tasks), run, data_dir)
         summary = _read_json(run / "summary.json")
         if ck["step"] >= cfg.train.steps and summary is not None:

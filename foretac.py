@@ -807,7 +807,7 @@ def save_checkpoint(path: str | Path, model: PolicyModule, cfg: Config, normaliz
         torch.save(payload, tmp)
 
 
-EXPORT_EXTRA = ("variant", "data_seeds", "selection_seeds", "sim_config", "condition", "expert", "best_val")  # what a rollout needs
+EXPORT_EXTRA = ("variant", "data_seeds", "selection_seeds", "sim_config", "condition", "expert", "best_val", "precision")  # what a rollout needs
 
 
 def export_checkpoint(src: str | Path, dst: str | Path, raw: bool = False) -> dict:

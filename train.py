@@ -87,7 +87,7 @@ def native_bf16(device: torch.device) -> bool:
     """Whether `device` multiplies bfloat16 natively: a CUDA GPU that supports it, or a CPU with AVX512-BF16
     or AMX instructions. Elsewhere (an AVX2-only CPU) bf16 products are emulated, several times slower than fp32."""
     if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
+        return torch.cuda.is_bf16_supported(including_emulation=False)
     if device.type == "cpu":
         probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")  # torch.cpu's instruction probes
         return any(getattr(torch.cpu, name, lambda: False)() for name in probes)
@@ -99,6 +99,21 @@ def resolve_precision(precision: str, device: torch.device) -> str:
     if precision == "auto":
         return "bf16" if native_bf16(device) else "fp32"
     return precision
+
+
+def recorded_precision(ck: dict) -> str:
+    """The precision a checkpoint's run ran in: recorded since `auto` exists, else its config's fp32 or bf16."""
+    return ck["extra"].get("precision") or foretac.checkpoint_config(ck).train.precision
+
+
+def check_same_precision(ck: dict, cfg: Config, device: torch.device, path: str | Path) -> None:
+    """A run continues (or is reused) only in the precision it ran in, whatever `train.precision` literally
+    says: `auto` on another machine may resolve otherwise, and one run must not mix fp32 and bf16 steps."""
+    was, now = recorded_precision(ck), resolve_precision(cfg.train.precision, device)
+    if was != now:
+        raise UserError(f"cannot continue '{path}': it was trained in {was} and train.precision="
+                        f"{cfg.train.precision} runs in {now} on this {device.type}; set train.precision={was} "
+                        f"where that is native, or start a new --out folder.")
 
 
 def autocast(device: torch.device, precision: str) -> torch.autocast:
@@ -151,7 +166,9 @@ class WeightAverage:
             b_avg.copy_(b)
 
 
-RESUME_MAY_CHANGE = ("train.keep_every",)  # settings a --resume may change: they change no weight
+# settings a --resume may change: keep_every changes no weight, and train.precision's literal may change
+# (bf16 <-> auto) where what it resolves to does not (`check_same_precision`)
+RESUME_MAY_CHANGE = ("train.keep_every", "train.precision")
 
 
 def snapshot_path(out: str | Path, step: int) -> Path:
@@ -295,11 +312,6 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
             raise UserError(f"cannot resume '{last_path}': its config differs in {', '.join(diff)}; "
                             f"use the same config and --set values, or a new --out folder.")
         check_same_episodes(ck, meta, out, data_dir)
-        was = ck["extra"].get("precision", foretac.checkpoint_config(ck).train.precision)
-        if was != precision:
-            raise UserError(f"cannot resume '{last_path}': it was trained in {was} and train.precision="
-                            f"{tc.precision} runs in {precision} on this {device.type}; resume where it ran, "
-                            f"or start a new --out folder.")
         normalizer = data.Normalizer.from_state_dict(ck["normalizer"])
     else:
         if last_path.exists() or snapshot_steps(out):
@@ -309,6 +321,11 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
                             "from trained weights; set --init or use model.lora_rank=0 for full training.")
 
     dist = _Dist(device)
+    if dist.mean(float(precision == "bf16")) not in (0.0, 1.0):  # every rank raises, none waits at a barrier
+        raise UserError(f"train.precision={tc.precision} resolves to bf16 on some ranks and fp32 on others; "
+                        f"set train.precision=fp32 or bf16 explicitly.")
+    if ck is not None:
+        check_same_precision(ck, cfg, device, last_path)
     if dist.enabled and device.type == "cuda":
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
         torch.cuda.set_device(device)

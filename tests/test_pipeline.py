@@ -192,8 +192,8 @@ def test_bf16_training_runs_its_products_in_bf16_and_keeps_the_weights_fp32(data
     ck = foretac.read_checkpoint(tmp_path / "b" / "last.pt")
     assert ck["config"]["train"]["precision"] == "bf16"
     assert {v.dtype for v in ck["model"].values() if v.is_floating_point()} == {torch.float32}
-    with pytest.raises(UserError, match="train.precision"):
-        train.train(dataset, tmp_path / "b", smoke_cfg("train.steps=4"), resume=True, progress=False)
+    with pytest.raises(UserError, match="trained in bf16 and train.precision=fp32"):
+        train.train(dataset, tmp_path / "b", smoke_cfg("train.steps=2"), resume=True, progress=False)
 
 
 def test_auto_precision_is_bf16_only_where_the_cpu_multiplies_it_natively(dataset, tmp_path, monkeypatch, capsys):
@@ -215,8 +215,18 @@ def test_auto_precision_is_bf16_only_where_the_cpu_multiplies_it_natively(datase
     monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)  # another machine
     with pytest.raises(UserError, match="trained in bf16 .* runs in fp32"):
         train.train(dataset, tmp_path / "a", cfg, resume=True, progress=False)
+    # the literal may change where the resolved precision does not: bf16 named explicitly continues it
+    explicit = smoke_cfg("train.steps=4", "train.precision=bf16")
+    assert train.train(dataset, tmp_path / "a", explicit, resume=True, stop_at=3, progress=False)["step"] == 3
     monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: True)
     assert train.train(dataset, tmp_path / "a", cfg, resume=True, progress=False)["step"] == 4
+    # a checkpoint from before the record: its config's precision is what it ran in
+    ck = foretac.read_checkpoint(tmp_path / "a" / "last.pt")
+    old = {**ck, "extra": {k: v for k, v in ck["extra"].items() if k != "precision"},
+           "config": {**ck["config"], "train": {**ck["config"]["train"], "precision": "bf16"}}}
+    assert train.recorded_precision(old) == "bf16"
+    with pytest.raises(UserError, match="trained in bf16"):
+        train.check_same_precision(old, smoke_cfg("train.precision=fp32"), cpu, "old")
     with pytest.raises(UserError, match="'fp32', 'bf16', 'auto'"):
         smoke_cfg("train.precision=fp16")
 
