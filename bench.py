@@ -45,7 +45,7 @@ import foretac
 import sim
 import train
 from common import CONDITIONS, TASKS, VARIANTS, UserError, atomic_path, atomic_write_text, output_dir, to_dict
-from config import Config, config_diff, load_config
+from config import Config, load_config
 
 CONFIGS = Path(__file__).resolve().with_name("configs")
 PROTOCOLS = ("paper", "scratch")
@@ -142,15 +142,14 @@ def train_or_reuse(data_dir: Path, run: Path, cfg: Config, progress: bool) -> tu
     last = run / "last.pt"
     if last.exists():
         ck = foretac.read_checkpoint(last)
-        diff = [k for k in config_diff(foretac.checkpoint_config(ck), cfg, ("model", "train"))
-                if k not in train.RESUME_MAY_CHANGE]
+        diff = train.settings_changed(ck, cfg)
         if diff:
             raise UserError(f"'{run}' holds a run with other settings ({', '.join(diff)}); pass another --out, "
                             f"or the same preset, protocol and --set values to resume.")
-        train.check_same_precision(ck, cfg, foretac.resolve_device(cfg.device), run)
         train.check_same_episodes(ck, train.only_tasks(data.read_metadata(data_dir), cfg.train.tasks), run, data_dir)
         summary = _read_json(run / "summary.json")
         if ck["step"] >= cfg.train.steps and summary is not None:
+            train.check_same_precision(ck, cfg, foretac.resolve_device(cfg.device), run)  # a resume checks it itself
             return summary, True
     return train.train(data_dir, run, cfg, resume=last.exists(), progress=progress), False
 

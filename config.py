@@ -262,8 +262,8 @@ class TrainConfig:
     precision: Literal["fp32", "bf16", "auto"] = "fp32"  # bf16: the training step's matrix products in
     #   bfloat16 (torch.autocast; weights, optimizer, validation and rollouts stay fp32, attention too on a
     #   CPU). Faster only where the CPU or GPU multiplies bf16 natively; on an AVX2-only CPU it ran at
-    #   0.11x fp32's samples/s. auto picks bf16 only where it is native (`train.resolve_precision`). `cli.py speed`
-    #   measures both
+    #   0.11x fp32's samples/s. auto picks bf16 only where it is native (`train.resolve_precision`);
+    #   `cli.py speed` measures both
 
     def __post_init__(self) -> None:
         bad = []

@@ -171,6 +171,13 @@ class WeightAverage:
 RESUME_MAY_CHANGE = ("train.keep_every", "train.precision")
 
 
+def settings_changed(ck: dict, cfg: Config) -> list[str]:
+    """The model and training settings in which `cfg` differs from checkpoint `ck`'s run, less those a
+    resume may change (`RESUME_MAY_CHANGE`); empty when the run may go on under `cfg`."""
+    diff = config_diff(foretac.checkpoint_config(ck), cfg, ("model", "train"))
+    return [k for k in diff if k not in RESUME_MAY_CHANGE]
+
+
 def snapshot_path(out: str | Path, step: int) -> Path:
     """Where `train.keep_every` keeps the rollout weights of `step`: out/step_NNNNNN.pt."""
     return Path(out) / f"step_{step:06d}.pt"
@@ -306,8 +313,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
         if not last_path.is_file():
             raise UserError(f"--resume was given but '{last_path}' does not exist; drop --resume to start a new run.")
         ck = foretac.read_checkpoint(last_path)
-        diff = [k for k in config_diff(foretac.checkpoint_config(ck), cfg, ("model", "train"))
-                if k not in RESUME_MAY_CHANGE]
+        diff = settings_changed(ck, cfg)
         if diff:
             raise UserError(f"cannot resume '{last_path}': its config differs in {', '.join(diff)}; "
                             f"use the same config and --set values, or a new --out folder.")
