@@ -231,6 +231,26 @@ def test_auto_precision_is_bf16_only_where_the_cpu_multiplies_it_natively(datase
         smoke_cfg("train.precision=fp16")
 
 
+def test_bench_reuses_a_finished_run_only_in_the_precision_it_ran_in(dataset, tmp_path, monkeypatch):
+    """bench.train_or_reuse: a finished run is reused as it is only where train.precision resolves to what it
+    ran in (the literal may differ); on a machine where auto resolves otherwise it is refused, not mixed."""
+    import bench
+
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: True)
+    run, cfg = tmp_path / "run", smoke_cfg("train.steps=2", "train.precision=auto")
+    summary, reused = bench.train_or_reuse(dataset, run, cfg, progress=False)
+    assert not reused and summary["precision"] == "bf16" and summary["step"] == 2
+    assert bench.train_or_reuse(dataset, run, cfg, progress=False) == (summary, True)
+    explicit = smoke_cfg("train.steps=2", "train.precision=bf16")
+    assert bench.train_or_reuse(dataset, run, explicit, progress=False) == (summary, True)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)  # another machine
+    before = (run / "last.pt").read_bytes()
+    with pytest.raises(UserError, match="trained in bf16 and train.precision=auto runs in fp32"):
+        bench.train_or_reuse(dataset, run, cfg, progress=False)
+    assert (run / "last.pt").read_bytes() == before  # refused before anything was written
+
+
 def test_speed_measures_both_precisions_in_one_run():
     res = pipeline.speed(SMOKE, steps=2, latency_calls=2, sim_steps=20)
     assert res["train_precision"] == "fp32" and res["train_samples_per_s_model_only_bf16"] > 0
@@ -878,12 +898,15 @@ def test_policy_keeps_tactile_history_and_executes_the_chunk_in_order(dataset, t
 
 
 @pytest.mark.slow
-def test_demo_runs_every_stage_with_its_sim_settings(tmp_path):
+def test_demo_runs_every_stage_with_its_sim_settings(tmp_path, monkeypatch):
     """pipeline.demo on a tiny setting: the demo's sim settings reach collection and evaluation, and its
     overrides the training config beside the caller's."""
     settings = {"tasks": ("peg",), "episodes": 1, "steps": 2, "trials": 1, "workers": 1,
                 "overrides": ["model.width=32", "model.expert_width=32", "model.n_heads=2", "train.batch_size=4",
                               "train.warmup_steps=1", "train.val_every=2", "train.ckpt_every=2"]}
+    # a CPU that multiplies bf16 natively, whatever runs the test: the demo trains in what `auto` resolves to
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: True)
     res = pipeline.demo(tmp_path, device="cpu", settings=settings, progress=False)
     meta = json.loads((tmp_path / "data" / "meta.json").read_text())
     assert res["tasks"]["peg"]["trials"] == 1
@@ -892,7 +915,7 @@ def test_demo_runs_every_stage_with_its_sim_settings(tmp_path):
         assert meta["sim_config"][key] == value
         assert json.loads(ck["extra"]["sim_config"])[key] == value
     assert ck["config"]["model"]["state_dim"] == 8 and ck["config"]["train"]["precision"] == "auto"
-    assert ck["extra"]["precision"] == train.resolve_precision("auto", torch.device("cpu"))
+    assert ck["extra"]["precision"] == "bf16"
     assert ck["config"]["model"]["width"] == 32
 
 
