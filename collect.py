@@ -22,6 +22,8 @@ Design choices:
   torch only with `--policy`.
 - With `--policy` the learner's rollouts run on one torch thread in every worker, so that the episodes
   do not depend on the number of workers either (CPU float sums change with the thread count).
+- `--perturb` makes bursts of the same timing from the teacher's own action, displaced (`PerturbedBursts`):
+  recoveries in contact without a trained policy. Its draws come from the attempt seed as well.
 """
 from __future__ import annotations
 
@@ -38,6 +40,7 @@ import numpy as np
 from tqdm import tqdm
 
 import sim
+from kinematics import tcp_pose, ur_ik
 from common import CONDITIONS, TASKS, UserError, append_jsonl, make_pool, output_dir, tally, to_dict, usable_cores
 from tasks import MODES
 from data import (ARRAY_KEYS, FORMAT_VERSION, FPS, META_NAME, cell_difference, check_format_version, episode_name,
@@ -65,8 +68,23 @@ def attempt_seed(seed: int, task: str, attempt: int) -> int:
     return seed * 10 * ATTEMPTS_PER_TASK + TASKS.index(task) * ATTEMPTS_PER_TASK + attempt
 
 
+class _BurstTiming:
+    """When bursts start and how long they last, shared by the burst drivers: a burst starts at a step outside
+    one with probability share / (mean length x (1 - share)), so that the expected fraction of an episode's
+    steps inside bursts is `share` and the gaps between bursts average about mean length x (1 - share) / share
+    steps. A driver has reset(seed) before an episode, begin() when a burst starts, drive(obs, action) -> the
+    executed action [A] inside one, follow(obs) outside one, and `count_key`, the episode key counting its steps."""
+
+    share: float
+    length: tuple[int, int]
+
+    def start_probability(self) -> float:
+        mean = sum(self.length) / 2
+        return self.share / (mean * (1.0 - self.share))
+
+
 @dataclasses.dataclass
-class PolicyBursts:
+class PolicyBursts(_BurstTiming):
     """On-policy detours for `collect --policy` (DAgger, Ross et al. 2011, with the teacher as the expert
     that labels): at random moments a trained policy takes the arm for `length` steps while the teacher
     keeps running its script on the same observations; the executed action is the policy's, the recorded
@@ -74,28 +92,73 @@ class PolicyBursts:
     its plan, so an episode shows the states the learner drives into and the teacher's way out of them.
 
     `policy`: reset(seed), observe(obs), act(obs) -> action [A] (evaluate.Policy). `share`: the expected
-    fraction of an episode's steps under the policy: a burst starts at a step outside one with probability
-    share / (mean length x (1 - share)), so that the gaps between bursts average about mean length x
-    (1 - share) / share steps.
+    fraction of an episode's steps under the policy (`_BurstTiming`).
     """
 
     policy: Any
     share: float
     length: tuple[int, int] = (10, 30)  # steps of one burst, drawn uniformly (inclusive): 0.17-0.5 s at 60 Hz
+    count_key = "policy_steps"
 
-    def start_probability(self) -> float:
-        mean = sum(self.length) / 2
-        return self.share / (mean * (1.0 - self.share))
+    def reset(self, seed: int) -> None:
+        self.policy.reset(seed)
+
+    def begin(self) -> None:
+        pass
+
+    def drive(self, obs: dict, action: np.ndarray) -> np.ndarray:
+        return np.asarray(self.policy.act(obs), dtype=np.float32)  # [A], the learner's
+
+    def follow(self, obs: dict) -> None:
+        self.policy.observe(obs)  # its history (tactile window, chunks) stays that of the episode
+
+
+@dataclasses.dataclass
+class PerturbedBursts(_BurstTiming):
+    """Scripted detours everywhere, contact included, for `collect --perturb`: for a burst the teacher's own
+    action is executed displaced by an offset drawn at the burst's start and held to its end, `tcp_mm` mm of
+    the grasp point in a random direction (its vertical part a quarter) and `grip_mm` mm of finger travel either
+    way, while the recorded action stays the teacher's (DART, Laskey et al. 2017). Unlike the free-space
+    detours of `tasks.Expert`, these also press deeper into a board, squeeze a chip harder or softer, push a
+    peg against the hole's rim: the sort of error a learned policy makes in contact, with the teacher's
+    answer to it, and without a trained policy to make it. `grip_per_m`: gripper command per metre of finger
+    travel (2 / stroke), set from the cell. Its draws come from the episode seed, on a stream of their own."""
+
+    share: float
+    length: tuple[int, int] = (10, 30)
+    tcp_mm: tuple[float, float] = (0.5, 2.0)
+    grip_mm: tuple[float, float] = (0.25, 1.5)
+    grip_per_m: float = 2 / 0.085
+    count_key = "perturbed_steps"
+
+    def reset(self, seed: int) -> None:
+        self.rng = np.random.default_rng([seed, 3])
+        self.offset, self.grip_offset = np.zeros(3), 0.0
+
+    def begin(self) -> None:
+        d = self.rng.normal(size=3)
+        d[2] *= 0.25  # mostly sideways, so that a burst seldom drives a held object into the surface below it
+        self.offset = d * self.rng.uniform(*self.tcp_mm) * 1e-3 / np.linalg.norm(d)  # [3] m
+        self.grip_offset = float(self.rng.choice((-1.0, 1.0)) * self.rng.uniform(*self.grip_mm) * 1e-3 * self.grip_per_m)
+
+    def drive(self, obs: dict, action: np.ndarray) -> np.ndarray:
+        q = np.asarray(action[:6], dtype=float)  # [6] the teacher's joint targets
+        p, R = tcp_pose(q)  # [3], [3, 3]
+        return np.append(ur_ik(p + self.offset, R, q), action[6] + self.grip_offset).astype(np.float32)  # [A]
+
+    def follow(self, obs: dict) -> None:
+        pass
 
 
 def record_attempt(env: Any, expert: Any, task: str, seed: int, teacher: str, tail: int = 0,
-                   bursts: PolicyBursts | None = None) -> dict:
+                   bursts: PolicyBursts | PerturbedBursts | None = None) -> dict:
     """Roll the expert out once from `seed`; the episode pairs the observation at t with the expert's action
     at t: the one applied, or its `label` where the expert records another (its DART detours).
     `teacher` names the expert in the episode file; after a success, `tail` more steps are recorded
-    (module docstring), up to the first step that fails the task. With `bursts` the policy drives some
-    steps (`PolicyBursts`; their timing comes from the seed), the recorded actions stay the teacher's, and
-    the episode dict also holds `policy_steps`, the number of steps the policy drove. `failure` says why an
+    (module docstring), up to the first step that fails the task. With `bursts` a policy or a perturbation
+    drives some steps (`PolicyBursts`, `PerturbedBursts`; their timing comes from the seed), the recorded
+    actions stay the teacher's, and the episode dict also holds the number of steps driven so, under the
+    driver's `count_key` (`policy_steps`, `perturbed_steps`). `failure` says why an
     unsuccessful attempt failed (the task's `info["failure"]`; "unknown" from an env that gives none); None
     on success."""
     obs, info = env.reset(seed=seed)
@@ -104,22 +167,23 @@ def record_attempt(env: Any, expert: Any, task: str, seed: int, teacher: str, ta
     frames: dict[str, list[np.ndarray]] = {k: [] for k in ARRAY_KEYS}
     if bursts is not None:
         rng = np.random.default_rng([seed, 2])  # burst timing; the env's and the teacher's streams are their own
-        bursts.policy.reset(seed)
+        bursts.reset(seed)
         p_start, (lo, hi) = bursts.start_probability(), bursts.length
-    left, policy_steps = 0, 0  # steps left in the present burst; steps the policy drove
+    left, burst_steps = 0, 0  # steps left in the present burst; steps driven in bursts
 
     def step(obs: dict, may_burst: bool = True) -> tuple:
-        nonlocal left, policy_steps
+        nonlocal left, burst_steps
         action = np.asarray(expert.act(obs), dtype=np.float32)  # [A], executed unless a burst is on
         label = np.asarray(getattr(expert, "label", action), dtype=np.float32)  # [A], recorded (DART)
         if bursts is not None:
             if left == 0 and may_burst and rng.random() < p_start:
                 left = int(rng.integers(lo, hi + 1))
+                bursts.begin()
             if left > 0:
-                action = np.asarray(bursts.policy.act(obs), dtype=np.float32)  # [A], the learner's
-                left, policy_steps = left - 1, policy_steps + 1
+                action = bursts.drive(obs, action)  # [A], executed; the label stays the teacher's
+                left, burst_steps = left - 1, burst_steps + 1
             else:
-                bursts.policy.observe(obs)
+                bursts.follow(obs)
         # Copies: an env may hand out the same buffers every step.
         frames["images"].append(np.array(obs["images"], dtype=np.uint8))  # [V, C, Hi, Wi]
         frames["state"].append(np.array(obs["state"], dtype=np.float32))  # [S]
@@ -143,7 +207,7 @@ def record_attempt(env: Any, expert: Any, task: str, seed: int, teacher: str, ta
                       expert=teacher)
     ep["failure"] = None if success else str(info.get("failure") or "unknown")  # not saved: attempts.jsonl
     if bursts is not None:
-        ep["policy_steps"] = policy_steps
+        ep[bursts.count_key] = burst_steps
     return ep
 
 
@@ -181,7 +245,7 @@ class _AttemptRunner:
     """Runs attempts in one process, keeping the env of the current task (closed when the task changes)."""
 
     def __init__(self, factory: Callable, condition: str, image_size: int, out: Path, teacher: str, tail: int = 0,
-                 policy: dict | None = None):
+                 policy: dict | None = None, perturb: dict | None = None):
         self.factory, self.condition, self.image_size, self.out, self.teacher = factory, condition, image_size, out, teacher
         self.tail = tail
         self.task, self.env, self.expert = None, None, None
@@ -195,6 +259,9 @@ class _AttemptRunner:
             if _sha256(policy["ckpt"]) != policy["sha256"]:
                 raise UserError(f"checkpoint '{policy['ckpt']}' changed while collecting; rerun when it is written.")
             self.bursts = PolicyBursts(loaded, policy["share"])
+        elif perturb is not None:
+            self.bursts = PerturbedBursts(perturb["share"], length=tuple(perturb["length"]),
+                                          tcp_mm=tuple(perturb["tcp_mm"]), grip_mm=tuple(perturb["grip_mm"]))
 
     def run(self, job: tuple[str, int, int]) -> dict:
         task, attempt, seed = job
@@ -202,6 +269,8 @@ class _AttemptRunner:
             self.close()
             self.env, self.expert = self.factory(task, self.condition, self.image_size)
             self.task = task
+            if isinstance(self.bursts, PerturbedBursts):  # finger travel -> command, by this cell's stroke
+                self.bursts.grip_per_m = 2.0 / self.env.cfg.stroke
         ep = record_attempt(self.env, self.expert, task, seed, self.teacher, self.tail, self.bursts)
         name = None
         if ep["success"]:
@@ -211,8 +280,9 @@ class _AttemptRunner:
         r = {"task": task, "attempt": attempt, "seed": seed, "success": ep["success"], "file": name,
              "steps": int(ep["state"].shape[0]),
              "env_config": to_dict(config) if dataclasses.is_dataclass(config) else None}
-        if "policy_steps" in ep:
-            r["policy_steps"] = ep["policy_steps"]
+        for k in ("policy_steps", "perturbed_steps"):
+            if k in ep:
+                r[k] = ep[k]
         if not ep["success"]:
             r["failure"] = ep["failure"]
         return r
@@ -254,7 +324,8 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
             condition: str = "normal", image_size: int = 64, progress: bool = True,
             env_factory: Callable[[str, str, int], tuple[Any, Any]] = sim.env_and_expert,
             max_attempts_factor: int = 3, sim_config: dict | None = None, expert: str = "tactile",
-            tail: int = 0, policy: str | os.PathLike | None = None, policy_share: float = 0.25) -> dict:
+            tail: int = 0, policy: str | os.PathLike | None = None, policy_share: float = 0.25,
+            perturb: float | None = None) -> dict:
     """Record `episodes` successful demonstrations of `expert` (tasks.MODES) for each task into `out`
     and write meta.json.
 
@@ -265,7 +336,9 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
     `sim_config` overrides `sim.SimConfig` fields for the default factory (e.g. {"pose_scale": 0.0}).
     `tail` steps of the teacher are recorded past each success (module docstring).
     `policy`: a checkpoint of `cli.py train` that drives `policy_share` of the steps in bursts while the
-    teacher labels them (`PolicyBursts`); only episodes that still succeed are kept, as always.
+    teacher labels them (`PolicyBursts`); only episodes that still succeed are kept, as always. `perturb`:
+    instead of a policy, the teacher's own action displaced in bursts over that expected share of the steps
+    (`PerturbedBursts`, with its default sizes).
     Returns a summary: per task episodes / attempts / expert success rate, and the timing.
     """
     tasks = list(dict.fromkeys(tasks))
@@ -305,11 +378,23 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
         env_factory = functools.partial(sim.env_and_expert, sim_config=dict(sim_config or {}), expert=expert)
     elif sim_config:
         raise UserError("sim_config only applies to the simulator; pass it without a custom env_factory.")
+    if policy is not None and perturb is not None:
+        raise UserError("--perturb and --policy both drive the arm in bursts; pass one of them.")
     policy_run = None
     if policy is not None:
         if not sim_env:
             raise UserError("--policy drives the simulator's arm; it does not apply with a custom env_factory.")
         policy_run = _policy_settings(policy, policy_share, image_size, sim_changed)
+    perturb_run = None
+    if perturb is not None:
+        if not sim_env:
+            raise UserError("--perturb displaces the simulator teacher's actions; it does not apply with a custom "
+                            "env_factory.")
+        if isinstance(perturb, bool) or not isinstance(perturb, (int, float)) or not 0.0 < perturb <= 0.75:
+            raise UserError(f"--perturb must lie in (0, 0.75], got {perturb!r}: it is the fraction of steps in "
+                            f"perturbed bursts, and the teacher needs the rest to lead the arm back.")
+        b = PerturbedBursts(float(perturb))
+        perturb_run = {"share": b.share, "length": list(b.length), "tcp_mm": list(b.tcp_mm), "grip_mm": list(b.grip_mm)}
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out '{out}' is a file; pass a folder.")
@@ -323,6 +408,8 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
         settings["tail"] = tail
     if policy_run is not None:  # the checkpoint by content: a retrained file at the same path is another policy
         settings["policy"] = {k: policy_run[k] for k in ("sha256", "share")}
+    if perturb_run is not None:
+        settings["perturb"] = perturb_run
     old = _read_meta_raw(out)
     if old is not None:
         check_format_version(old.get("format_version"), out / META_NAME)
@@ -362,7 +449,7 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
     n_run = n_ok = 0
     env_config = old.get("sim_config") if old else None
     t0 = time.perf_counter()
-    args = (env_factory, condition, image_size, out, expert, tail, policy_run)
+    args = (env_factory, condition, image_size, out, expert, tail, policy_run, perturb_run)
     pool = None  # started at the first attempt: a finished run starts nothing
     try:
         pending = 0
@@ -401,8 +488,9 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
             if steps is None:  # file from a run whose log was lost
                 steps = int(load_episode(out / episode_name(t, s), keys=("state",))["state"].shape[0])
             entry = {"file": episode_name(t, s), "task": t, "seed": s, "attempt": j, "steps": steps, "expert": expert}
-            if "policy_steps" in log.get((t, j), {}):
-                entry["policy_steps"] = log[(t, j)]["policy_steps"]
+            for k in ("policy_steps", "perturbed_steps"):
+                if k in log.get((t, j), {}):
+                    entry[k] = log[(t, j)][k]
             new.append(entry)
     per_task = dict((old or {}).get("tasks", {}))
     for t in tasks:
@@ -432,8 +520,10 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
     short = [t for t in tasks if per_task[t]["episodes"] < episodes]
     if short:
         t = short[0]
-        who = f"the {expert} expert" + (f" with the policy driving {policy_share:.0%} of the steps" if policy_run else "")
-        fix = "a lower --policy-share or a better policy" if policy_run else "check the simulator"
+        who = f"the {expert} expert" + (f" with the policy driving {policy_share:.0%} of the steps" if policy_run else
+                                        f" perturbed in {perturb:.0%} of the steps" if perturb_run else "")
+        fix = ("a lower --policy-share or a better policy" if policy_run else "a lower --perturb" if perturb_run
+               else "check the simulator")
         raise UserError(f"{who} succeeded in only {per_task[t]['episodes']} of {per_task[t]['attempts']} "
                         f"attempts on task '{t}' (cap {cap}); the episodes so far are kept in '{out}', "
                         f"try {fix}, or ask for fewer --episodes.")

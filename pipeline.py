@@ -24,7 +24,7 @@ import foretac
 import sim
 import synthetic
 import train
-from common import JOINTS, TASKS, output_dir
+from common import JOINTS, TASKS, UserError, output_dir, to_dict
 from config import load_config
 
 
@@ -33,7 +33,13 @@ from config import load_config
 # =============================================================================================
 DEMO = {  # a setting small enough for a few CPU minutes that still runs every stage; README, `demo`
     "tasks": TASKS,
-    "episodes": 20,  # demonstrations per task
+    "episodes": 10,  # demonstrations per task, as recorded
+    # ... and as many again in which the teacher's own actions are displaced in bursts over a quarter of the
+    # steps (`collect --perturb`; the episodes record the teacher's answers): recoveries in contact, with no
+    # policy to train first. Same 80 episodes and 3,000 steps: 35.0 % against 17.5 % over 160 evaluation
+    # episodes on training seeds 0-1 (results/README.md, 2026-12-23 (evening))
+    "perturbed": 10,
+    "perturb": 0.25,
     "expert": "tactile",  # the teacher: decides only from what the policy observes (collect.py)
     "steps": 3000,  # optimizer steps at batch 32 with the default model
     "trials": 10,  # evaluation rollouts per task
@@ -75,10 +81,18 @@ def demo(out_dir: str | Path, device: str = "auto", settings: dict | None = None
     s["overrides"] = (*DEMO["overrides"], *(settings or {}).get("overrides", ()))  # later ones win
     out = output_dir(out_dir, "demo")
     t0 = time.perf_counter()
+    sim_config = s.get("sim") or None
     print(f"[1/3] collecting {s['episodes']} {s['expert']} demonstrations per task for {', '.join(s['tasks'])} "
-          f"-> {out / 'data'}")
-    collect.collect(s["tasks"], s["episodes"], out / "data", workers=2, seed=0, progress=progress,
-                    sim_config=s.get("sim") or None, expert=s["expert"])
+          f"-> {out / 'demos'}" + (f", and {s['perturbed']} more with the teacher perturbed in {s['perturb']:.0%} of "
+                                   f"the steps -> {out / 'perturbed'}" if s["perturbed"] else ""))
+    collect.collect(s["tasks"], s["episodes"], out / "demos", workers=2, seed=0, progress=progress,
+                    sim_config=sim_config, expert=s["expert"])
+    data_dir = out / "demos"
+    if s["perturbed"]:
+        collect.collect(s["tasks"], s["perturbed"], out / "perturbed", workers=2, seed=1, progress=progress,
+                        sim_config=sim_config, expert=s["expert"], perturb=s["perturb"])
+        data_dir = out / "data"
+        _merge_once([out / "demos", out / "perturbed"], data_dir, [s["episodes"], s["perturbed"]])
     run = out / s["variant"]
     cfg = load_config(Path(__file__).with_name("configs") / "default.yaml",
                       [f"model.variant={s['variant']}", f"train.steps={s['steps']}", f"device={device}",
@@ -87,14 +101,26 @@ def demo(out_dir: str | Path, device: str = "auto", settings: dict | None = None
     last = run / "last.pt"
     resume = last.exists()
     if not (resume and foretac.read_checkpoint(last)["step"] >= cfg.train.steps):
-        train.train(out / "data", run, cfg, resume=resume, progress=progress)
+        train.train(data_dir, run, cfg, resume=resume, progress=progress)
     print(f"[3/3] evaluating {s['trials']} closed-loop trials per task -> {run / 'eval_normal'}")
     res = evaluate.evaluate(last, s["tasks"], s["trials"], run / "eval_normal", device=device, progress=progress,
                             workers=s["workers"])
     print(evaluate.results_table([res]))
-    print(f"done in {time.perf_counter() - t0:.0f} s. data: {out / 'data'}  checkpoint: {last}  "
+    print(f"done in {time.perf_counter() - t0:.0f} s. data: {data_dir}  checkpoint: {last}  "
           f"results: {run / 'eval_normal' / 'results.json'}")
     return res
+
+
+def _merge_once(sources: list[Path], into: Path, counts: list[int]) -> None:
+    """The demo's training folder: `counts` episodes a task of each source merged into `into` (data.merge_folders,
+    whole or not at all); on a rerun the folder is kept when it was merged from the same sources and counts."""
+    if into.exists():
+        meta = data.read_metadata(into)  # corrupted -> UserError
+        had = [(str(Path(m["folder"]).resolve()), m["episodes"]) for m in (meta.get("settings") or {}).get("merged", [])]
+        if had != [(str(p.resolve()), n) for p, n in zip(sources, counts)]:
+            raise UserError(f"'{into}' holds data of another demo setting; pass another --out, or delete '{into}'.")
+        return
+    data.merge_folders(sources, into, counts, sim_defaults=to_dict(sim.SimConfig()))
 
 
 def _peak_rss_mb() -> float:

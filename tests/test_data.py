@@ -19,6 +19,7 @@ import torch
 
 import collect
 import data
+import sim
 import synthetic
 from common import UserError
 
@@ -767,6 +768,93 @@ def test_policy_bursts_execute_the_policy_and_record_the_teacher():
     tailed = collect.record_attempt(env, FakeExpert(env), "peg", 0, "tactile", tail=6,  # 5 steps, then the tail
                                     bursts=collect.PolicyBursts(policy, 0.75, length=(3, 3)))  # bursts back to back
     assert tailed["policy_steps"] == env.length and policy.observed == 6  # the 2nd burst is cut at the tail
+
+
+def test_perturbed_bursts_displace_the_teachers_action_and_record_it_unchanged():
+    """`PerturbedBursts.drive`: the teacher's joint targets moved so that the grasp point shifts by the
+    burst's offset (tcp_mm long, its vertical part shrunk) with the tool's rotation kept, and the gripper
+    command shifted by grip_mm of finger travel; one offset for the whole burst, a new one at the next,
+    the same draws for the same seed. Through record_attempt the executed actions are the perturbed ones
+    and the recorded ones the teacher's."""
+    from kinematics import tcp_pose
+
+    b = collect.PerturbedBursts(0.25, grip_per_m=2 / 0.085)
+    q = sim.HOME_Q + np.array([0.1, 0.2, -0.3, 0.1, 0.0, 0.4])
+    action = np.append(q, 0.4).astype(np.float32)  # [7]
+    p0, R0 = tcp_pose(q.astype(np.float32).astype(float))
+    b.reset(5)
+    draws = []
+    for _ in range(40):
+        b.begin()
+        a1, a2 = b.drive({}, action), b.drive({}, action)
+        assert np.array_equal(a1, a2)  # held for the burst
+        p1, R1 = tcp_pose(a1[:6].astype(float))
+        d = p1 - p0
+        assert np.allclose(d, b.offset, atol=2e-5) and np.allclose(R1, R0, atol=1e-4)
+        assert b.tcp_mm[0] - 0.02 <= 1e3 * np.linalg.norm(d) <= b.tcp_mm[1] + 0.02
+        g = (a1[6] - action[6]) / b.grip_per_m * 1e3  # mm of finger travel
+        assert b.grip_mm[0] - 1e-3 <= abs(g) <= b.grip_mm[1] + 1e-3
+        draws.append((b.offset.copy(), b.grip_offset))
+    offsets = np.array([o for o, _ in draws])
+    assert np.abs(offsets[:, 2]).mean() < 0.5 * np.abs(offsets[:, :2]).mean()  # mostly sideways
+    assert {np.sign(g) for _, g in draws} == {-1.0, 1.0} and len({g for _, g in draws}) == 40
+    b.reset(5)
+    b.begin()
+    assert np.array_equal(b.offset, draws[0][0]) and b.grip_offset == draws[0][1]
+
+    class HomeEnv(FakeEnv):  # the joints near the UR's home, where the IK is well conditioned
+        def reset(self, seed):
+            obs, info = super().reset(seed)
+            self.q = np.append(sim.HOME_Q, 0.5) + 0.05 * self.rng.normal(size=7)
+            self.length = 400
+            return self._obs(), info
+
+    class HomeExpert(FakeExpert):
+        def act(self, obs):
+            return np.append(sim.HOME_Q, 0.5)
+
+    HomeEnv.max_steps = 400
+    env = HomeEnv("peg")
+    ep = collect.record_attempt(env, HomeExpert(env), "peg", seed=3, teacher="tactile",
+                                bursts=collect.PerturbedBursts(0.3))
+    np.testing.assert_allclose(ep["actions"], np.tile(np.append(sim.HOME_Q, 0.5), (len(ep["actions"]), 1)), atol=1e-6)
+    assert 0.15 < ep["perturbed_steps"] / 400 < 0.45 and "policy_steps" not in ep
+    env = HomeEnv("peg")
+    plain = collect.record_attempt(env, HomeExpert(env), "peg", seed=3, teacher="tactile")
+    assert not np.allclose(plain["state"], ep["state"])  # the perturbed actions were executed
+
+
+def test_collect_refuses_a_bad_perturb_before_making_a_folder(tmp_path, capsys):
+    import cli
+
+    out = tmp_path / "demos"
+    for share in (0.0, 0.9, -0.1, True):
+        with pytest.raises(UserError, match="--perturb must lie in"):
+            collect.collect(["peg"], 1, out, image_size=16, progress=False, perturb=share)
+    with pytest.raises(UserError, match="pass one of them"):
+        collect.collect(["peg"], 1, out, image_size=16, progress=False, perturb=0.25, policy=tmp_path / "none.pt")
+    with pytest.raises(UserError, match="custom env_factory"):
+        run_collect(out, episodes=1, perturb=0.25)
+    assert not out.exists()
+    assert cli.main(["collect", "--env", "real", "--perturb", "0.25", "--out", str(out)]) == 2
+    assert "--perturb only applies to the simulator" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_collect_perturb_is_recorded_and_guards_resume(tmp_path):
+    """One perturbed demonstration through the real sim: the settings and each episode's perturbed step
+    count are in meta.json, and a resume with another share is refused."""
+    out = tmp_path / "pert"
+    collect.collect(["peg"], 1, out, workers=1, image_size=16, progress=False, perturb=0.25,
+                    sim_config={"pose_scale": 0.0})
+    meta = data.read_metadata(out)
+    assert meta["settings"]["perturb"] == {"share": 0.25, "length": [10, 30], "tcp_mm": [0.5, 2.0],
+                                           "grip_mm": [0.25, 1.5]}
+    assert meta["episodes"][0]["perturbed_steps"] > 0
+    with pytest.raises(UserError, match="perturb="):
+        collect.collect(["peg"], 1, out, workers=1, image_size=16, progress=False, perturb=0.5,
+                        sim_config={"pose_scale": 0.0})
 
 
 def test_collect_refuses_a_bad_policy_before_making_a_folder(tmp_path):

@@ -900,8 +900,9 @@ def test_policy_keeps_tactile_history_and_executes_the_chunk_in_order(dataset, t
 @pytest.mark.slow
 def test_demo_runs_every_stage_with_its_sim_settings(tmp_path, monkeypatch):
     """pipeline.demo on a tiny setting: the demo's sim settings reach collection and evaluation, and its
-    overrides the training config beside the caller's."""
-    settings = {"tasks": ("peg",), "episodes": 1, "steps": 2, "trials": 1, "workers": 1,
+    overrides the training config beside the caller's; the training folder merges the plain and the
+    perturbed demonstrations, and a rerun keeps it only when it was merged from the same sources and counts."""
+    settings = {"tasks": ("peg",), "episodes": 1, "perturbed": 1, "steps": 2, "trials": 1, "workers": 1,
                 "overrides": ["model.width=32", "model.expert_width=32", "model.n_heads=2", "train.batch_size=4",
                               "train.warmup_steps=1", "train.val_every=2", "train.ckpt_every=2"]}
     # a CPU that multiplies bf16 natively, whatever runs the test: the demo trains in what `auto` resolves to
@@ -917,6 +918,12 @@ def test_demo_runs_every_stage_with_its_sim_settings(tmp_path, monkeypatch):
     assert ck["config"]["model"]["state_dim"] == 8 and ck["config"]["train"]["precision"] == "auto"
     assert ck["extra"]["precision"] == "bf16"
     assert ck["config"]["model"]["width"] == 32
+    assert [(Path(m["folder"]).name, m["episodes"]) for m in meta["settings"]["merged"]] == [("demos", 1), ("perturbed", 1)]
+    assert json.loads((tmp_path / "perturbed" / "meta.json").read_text())["settings"]["perturb"]["share"] == 0.25
+    assert "perturb" not in json.loads((tmp_path / "demos" / "meta.json").read_text())["settings"]
+    pipeline._merge_once([tmp_path / "demos", tmp_path / "perturbed"], tmp_path / "data", [1, 1])  # the same: kept
+    with pytest.raises(UserError, match="another demo setting"):
+        pipeline._merge_once([tmp_path / "demos", tmp_path / "perturbed"], tmp_path / "data", [1, 2])
 
 
 @pytest.mark.slow
