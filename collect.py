@@ -280,9 +280,8 @@ class _AttemptRunner:
         r = {"task": task, "attempt": attempt, "seed": seed, "success": ep["success"], "file": name,
              "steps": int(ep["state"].shape[0]),
              "env_config": to_dict(config) if dataclasses.is_dataclass(config) else None}
-        for k in ("policy_steps", "perturbed_steps"):
-            if k in ep:
-                r[k] = ep[k]
+        if self.bursts is not None:
+            r[self.bursts.count_key] = ep[self.bursts.count_key]
         if not ep["success"]:
             r["failure"] = ep["failure"]
         return r
@@ -395,6 +394,9 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
                             f"perturbed bursts, and the teacher needs the rest to lead the arm back.")
         b = PerturbedBursts(float(perturb))
         perturb_run = {"share": b.share, "length": list(b.length), "tcp_mm": list(b.tcp_mm), "grip_mm": list(b.grip_mm)}
+    # the episode key counting the steps driven in bursts (None: no bursts)
+    count_key = (PolicyBursts.count_key if policy_run is not None else
+                 PerturbedBursts.count_key if perturb_run is not None else None)
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out '{out}' is a file; pass a folder.")
@@ -488,9 +490,8 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
             if steps is None:  # file from a run whose log was lost
                 steps = int(load_episode(out / episode_name(t, s), keys=("state",))["state"].shape[0])
             entry = {"file": episode_name(t, s), "task": t, "seed": s, "attempt": j, "steps": steps, "expert": expert}
-            for k in ("policy_steps", "perturbed_steps"):
-                if k in log.get((t, j), {}):
-                    entry[k] = log[(t, j)][k]
+            if count_key is not None and count_key in log.get((t, j), {}):
+                entry[count_key] = log[(t, j)][count_key]
             new.append(entry)
     per_task = dict((old or {}).get("tasks", {}))
     for t in tasks:

@@ -85,6 +85,9 @@ def demo(out_dir: str | Path, device: str = "auto", settings: dict | None = None
     print(f"[1/3] collecting {s['episodes']} {s['expert']} demonstrations per task for {', '.join(s['tasks'])} "
           f"-> {out / 'demos'}" + (f", and {s['perturbed']} more with the teacher perturbed in {s['perturb']:.0%} of "
                                    f"the steps -> {out / 'perturbed'}" if s["perturbed"] else ""))
+    sources, counts = [out / "demos", out / "perturbed"], [s["episodes"], s["perturbed"]]
+    if s["perturbed"]:
+        _check_merged(sources, out / "data", counts)  # before collecting: a folder of another setting is refused
     collect.collect(s["tasks"], s["episodes"], out / "demos", workers=2, seed=0, progress=progress,
                     sim_config=sim_config, expert=s["expert"])
     data_dir = out / "demos"
@@ -92,7 +95,7 @@ def demo(out_dir: str | Path, device: str = "auto", settings: dict | None = None
         collect.collect(s["tasks"], s["perturbed"], out / "perturbed", workers=2, seed=1, progress=progress,
                         sim_config=sim_config, expert=s["expert"], perturb=s["perturb"])
         data_dir = out / "data"
-        _merge_once([out / "demos", out / "perturbed"], data_dir, [s["episodes"], s["perturbed"]])
+        _merge_once(sources, data_dir, counts)
     run = out / s["variant"]
     cfg = load_config(Path(__file__).with_name("configs") / "default.yaml",
                       [f"model.variant={s['variant']}", f"train.steps={s['steps']}", f"device={device}",
@@ -111,16 +114,23 @@ def demo(out_dir: str | Path, device: str = "auto", settings: dict | None = None
     return res
 
 
+def _check_merged(sources: list[Path], into: Path, counts: list[int]) -> bool:
+    """Whether the demo's merged folder `into` exists; raises UserError if it was merged from other sources or
+    counts (another demo setting), so that a rerun is refused before it collects anything."""
+    if not into.exists():
+        return False
+    meta = data.read_metadata(into)  # corrupted -> UserError
+    had = [(str(Path(m["folder"]).resolve()), m["episodes"]) for m in (meta.get("settings") or {}).get("merged", [])]
+    if had != [(str(p.resolve()), n) for p, n in zip(sources, counts)]:
+        raise UserError(f"'{into}' holds data of another demo setting; pass another --out, or delete '{into}'.")
+    return True
+
+
 def _merge_once(sources: list[Path], into: Path, counts: list[int]) -> None:
     """The demo's training folder: `counts` episodes a task of each source merged into `into` (data.merge_folders,
     whole or not at all); on a rerun the folder is kept when it was merged from the same sources and counts."""
-    if into.exists():
-        meta = data.read_metadata(into)  # corrupted -> UserError
-        had = [(str(Path(m["folder"]).resolve()), m["episodes"]) for m in (meta.get("settings") or {}).get("merged", [])]
-        if had != [(str(p.resolve()), n) for p, n in zip(sources, counts)]:
-            raise UserError(f"'{into}' holds data of another demo setting; pass another --out, or delete '{into}'.")
-        return
-    data.merge_folders(sources, into, counts, sim_defaults=to_dict(sim.SimConfig()))
+    if not _check_merged(sources, into, counts):
+        data.merge_folders(sources, into, counts, sim_defaults=to_dict(sim.SimConfig()))
 
 
 def _peak_rss_mb() -> float:

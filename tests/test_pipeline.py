@@ -901,7 +901,8 @@ def test_policy_keeps_tactile_history_and_executes_the_chunk_in_order(dataset, t
 def test_demo_runs_every_stage_with_its_sim_settings(tmp_path, monkeypatch):
     """pipeline.demo on a tiny setting: the demo's sim settings reach collection and evaluation, and its
     overrides the training config beside the caller's; the training folder merges the plain and the
-    perturbed demonstrations, and a rerun keeps it only when it was merged from the same sources and counts."""
+    perturbed demonstrations, and a rerun keeps it only when it was merged from the same sources and counts (with
+    other counts it is refused before anything is collected)."""
     settings = {"tasks": ("peg",), "episodes": 1, "perturbed": 1, "steps": 2, "trials": 1, "workers": 1,
                 "overrides": ["model.width=32", "model.expert_width=32", "model.n_heads=2", "train.batch_size=4",
                               "train.warmup_steps=1", "train.val_every=2", "train.ckpt_every=2"]}
@@ -924,6 +925,10 @@ def test_demo_runs_every_stage_with_its_sim_settings(tmp_path, monkeypatch):
     pipeline._merge_once([tmp_path / "demos", tmp_path / "perturbed"], tmp_path / "data", [1, 1])  # the same: kept
     with pytest.raises(UserError, match="another demo setting"):
         pipeline._merge_once([tmp_path / "demos", tmp_path / "perturbed"], tmp_path / "data", [1, 2])
+    # a rerun with other counts is refused before it collects anything into the sources
+    monkeypatch.setattr(pipeline.collect, "collect", lambda *a, **k: pytest.fail("collected before the refusal"))
+    with pytest.raises(UserError, match="another demo setting"):
+        pipeline.demo(tmp_path, device="cpu", settings={**settings, "perturbed": 2}, progress=False)
 
 
 @pytest.mark.slow
