@@ -137,6 +137,8 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--noise", choices=("fresh", "fixed"), default=None,
                    help="a new flow-noise draw per query, or the same draw all episode (default: eval.noise)")
     p.add_argument("--record", default=None, metavar="DIR", help="write one GIF per episode here")
+    p.add_argument("--trace", default=None, metavar="DIR",
+                   help="write one .npz per episode here: the states, executed actions and pad readings of every step")
     p.add_argument("--workers", type=int, default=None,
                    help="simulator processes rolling out episodes in parallel on the CPU, the torch threads shared "
                         "among them (default: 2 on a CPU with 2 cores or more, else 1; recorded with the run, as "
@@ -316,6 +318,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         _check_range("--seed", args.seed, 0, SEED_LIMIT - 1)
     if args.record:
         check_writable(args.record, "--record", folder=True)
+    if args.trace:
+        check_writable(args.trace, "--trace", folder=True)
     if args.env == "sim" and args.condition not in CONDITIONS:
         raise UserError(f"unknown condition '{args.condition}'; choose from {', '.join(CONDITIONS)}.")
 
@@ -335,8 +339,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         make_env = functools.partial(robot.RealEnv, rcfg, dry_run=args.dry_run, yes=args.yes,
                                      grip_command_state=grip_state)  # make_env(task)
     res = evaluate.evaluate(args.ckpt, tasks, args.trials, out, condition=args.condition,
-                            seed=args.seed, record_dir=args.record, device=args.device, replan=args.replan,
-                            ensemble=args.ensemble, noise=args.noise, ensemble_dims=args.ensemble_dims,
+                            seed=args.seed, record_dir=args.record, trace_dir=args.trace, device=args.device,
+                            replan=args.replan, ensemble=args.ensemble, noise=args.noise, ensemble_dims=args.ensemble_dims,
                             arm_window=args.arm_window, make_env=make_env, progress=not args.no_progress,
                             workers=args.workers, sim_overrides=sim_config or None)
     print(evaluate.results_table([res]))

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from collections import deque
 from pathlib import Path
@@ -255,25 +256,46 @@ def heldout_action_errors(model: PolicyModule, ds: data.EpisodeDataset, device: 
 
 
 def rollout(env: Any, policy: Policy, seed: int, record: bool = False) -> dict:
-    """One closed-loop episode -> {success, steps, info, tactile [T, F, 7, 4], frames (when record), hidden}.
+    """One closed-loop episode -> {success, steps, info, tactile [T+1, F, 7, 4], state [T+1, S], actions [T, A],
+    frames (when record), hidden}: T steps, the observations before and after each, the actions executed.
 
     `hidden`: the episode's hidden variable (`Task.hidden_summary`) where the cell knows it (the simulator),
     else None; it is read after the rollout, for the report, and never reaches the policy."""
     obs, info = env.reset(seed=seed)
     policy.reset(seed)
     tactile, frames = [np.asarray(obs["tactile"], np.float32)], []
+    state, actions = [np.asarray(obs["state"], np.float32)], []
     if record:
         frames.append((obs["images"], obs["tactile"]))
     steps, terminated, truncated = 0, False, False
     while not (terminated or truncated):
-        obs, _, terminated, truncated, info = env.step(policy.act(obs))
+        action = policy.act(obs)
+        actions.append(np.asarray(action, np.float32))
+        obs, _, terminated, truncated, info = env.step(action)
         tactile.append(np.asarray(obs["tactile"], np.float32))
+        state.append(np.asarray(obs["state"], np.float32))
         if record:
             frames.append((obs["images"], obs["tactile"]))
         steps += 1
     summary = getattr(getattr(env, "task", None), "hidden_summary", None)
     return {"success": bool(info.get("success", False)), "steps": steps, "info": info,
-            "tactile": np.stack(tactile), "frames": frames, "hidden": summary() if callable(summary) else None}
+            "tactile": np.stack(tactile), "state": np.stack(state), "actions": np.stack(actions),
+            "frames": frames, "hidden": summary() if callable(summary) else None}
+
+
+def write_trace(path: Path, r: dict) -> None:
+    """One rolled-out episode's numbers as an .npz, written atomically: `state` [T+1, S] and `tactile`
+    [T+1, F, 7, 4] (the observation before every step and after the last), `actions` [T, A] (executed),
+    and 0-d `success`, `failure` ("" on success) and `hidden` (Task.hidden_summary as JSON; "null" if unknown).
+    What `eval --trace` writes, for looking at where a policy leaves its teacher's path."""
+    arrays = {"state": r["state"], "tactile": r["tactile"], "actions": r["actions"],
+              "success": np.asarray(bool(r["success"])),
+              "failure": np.asarray("" if r["success"] else str(r["info"].get("failure") or "not done in time")),
+              "hidden": np.asarray(json.dumps(r["hidden"]))}
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:  # a file object: np.savez would append ".npz" to the temporary name
+            np.savez_compressed(f, **arrays)
+        os.chmod(tmp, 0o644)
 
 
 GIF_VIEW = 256  # px: each camera view is scaled up (nearest) to at least this size
@@ -380,11 +402,12 @@ class _EpisodeRunner:
     """Rolls out evaluation episodes (task, seed) -> their episodes.jsonl record, in this process or in
     a pool worker (common.make_pool): its own Policy of the checkpoint, the env of the current task
     (closed when the task changes and at `close`; a real cell's close() stops the arm), GIFs when
-    `record_dir` is set. A worker sets its torch threads to `threads` and loads the checkpoint; in this
+    `record_dir` is set, traces (`write_trace`) when `trace_dir` is. A worker sets its torch threads to `threads` and loads the checkpoint; in this
     process the caller's `policy` is used."""
 
     def __init__(self, ckpt: str, device: str, settings: dict, run_id: dict, condition: str, sim_settings: dict,
-                 record_dir: str | None, threads: int, make_env: Callable | None = None, policy: Policy | None = None):
+                 record_dir: str | None, threads: int, make_env: Callable | None = None, policy: Policy | None = None,
+                 trace_dir: str | None = None):
         if policy is None:
             torch.set_num_threads(threads)
             dev = torch.device(device)
@@ -392,6 +415,7 @@ class _EpisodeRunner:
             policy = Policy.from_loaded(model, cfg, ck, dev, **settings)
         self.policy, self.m = policy, policy.model.cfg
         self.run_id, self.condition, self.record_dir, self.make_env = run_id, condition, record_dir, make_env
+        self.trace_dir = trace_dir
         self.sim_cfg = sim.config_from(sim_settings) if sim_settings and make_env is None else None
         self.task, self.env = None, None
 
@@ -418,6 +442,8 @@ class _EpisodeRunner:
             write_gif(Path(self.record_dir) / f"{task}_{s}_{'ok' if r['success'] else 'fail'}.gif", r["frames"],
                       title=f"{task} · {m.variant}", outcome=outcome, forecasts=policy.forecasts,
                       tactile=r["tactile"], offsets=m.forecast_offsets if policy.forecasts else ())
+        if self.trace_dir is not None:
+            write_trace(Path(self.trace_dir) / f"{task}_{s}.npz", r)
         return rec
 
     def close(self) -> None:
@@ -437,7 +463,8 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
              seed: int | None = None, record_dir: str | Path | None = None, device: str = "auto",
              replan: int | None = None, make_env: Callable | None = None, progress: bool = True,
              ensemble: float | None = None, noise: str | None = None, sim_overrides: dict | None = None,
-             ensemble_dims: str | None = None, workers: int | None = None, arm_window: int | None = None) -> dict:
+             ensemble_dims: str | None = None, workers: int | None = None, arm_window: int | None = None,
+             trace_dir: str | Path | None = None) -> dict:
     """Closed-loop success of a checkpoint on `tasks` × `trials`; results appended as they come.
 
     The simulator is set up as it was for the training data (the checkpoint's `sim_config`), with
@@ -448,6 +475,8 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
     of a single process running with that many threads; the run is recorded with its `workers`, as a
     different thread count changes the floating-point sums and so the rollouts. None: as the episodes
     already in `out_dir` were run, else `auto_workers`.
+
+    `trace_dir`: one .npz per episode rolled out by this call (`write_trace`: states, executed actions, pads).
 
     `out_dir/episodes.jsonl` gets one line per finished episode; a rerun with the same arguments
     skips the episodes already there, so a crash loses at most the running ones. Writes
@@ -525,7 +554,8 @@ def evaluate(ckpt: str | Path, tasks: Sequence[str], trials: int, out_dir: str |
             while pending and inflight < workers:
                 pool = pool or make_pool(workers, _EpisodeRunner, str(ckpt), str(dev), settings, run_id, condition,
                                          sim_settings, None if record_dir is None else str(record_dir), threads,
-                                         make_env, policy if workers == 1 else None, what="eval")
+                                         make_env, policy if workers == 1 else None,
+                                         None if trace_dir is None else str(trace_dir), what="eval")
                 pool.submit(pending.pop())
                 inflight += 1
             rec = pool.get()

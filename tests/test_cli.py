@@ -15,9 +15,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import cli
+import foretac
 import synthetic
 from common import TASKS
 
@@ -50,6 +52,37 @@ def test_train_writes_checkpoint_log_and_summary(trained):
     assert log[-1]["step"] == 6 and {"loss", "action_loss", "forecast_loss", "samples_per_s"} <= set(log[-1]) | set(log[-2])
     summary = json.loads((run / "summary.json").read_text())
     assert summary["step"] == 6 and summary["variant"] == "foretac" and summary["last"] == str(run / "last.pt")
+
+
+@pytest.mark.slow
+def test_eval_trace_holds_the_executed_episode(trained, tmp_path):
+    """`eval --trace`: one .npz per episode whose executed actions, replayed open loop from the same seed in a
+    fresh cell, give back the recorded states and pad readings step for step, with the episode's outcome."""
+    import sim
+
+    run, _ = trained
+    out, traces = tmp_path / "eval", tmp_path / "traces"
+    assert cli.main(["eval", "--ckpt", str(run / "last.pt"), "--tasks", "peg", "--trials", "1", "--out", str(out),
+                     "--trace", str(traces), "--sim-set", "max_steps={peg: 25}", "--workers", "1",
+                     "--no-progress"]) == 0
+    rec = json.loads((out / "episodes.jsonl").read_text())
+    tr = np.load(traces / f"peg_{rec['seed']}.npz")
+    T = rec["steps"]
+    assert tr["actions"].shape == (T, 7) and tr["state"].shape[0] == T + 1 and tr["tactile"].shape == (T + 1, 2, 7, 4)
+    assert bool(tr["success"]) == rec["success"] and str(tr["failure"]) == (rec["info"].get("failure") or "")
+    assert json.loads(str(tr["hidden"])) == rec["hidden"]
+    m = foretac.load_checkpoint(run / "last.pt")[1].model
+    env = sim.Env("peg", image_size=m.image_size, config=sim.config_from({"max_steps": {"peg": 25}}))
+    try:
+        obs, _ = env.reset(seed=rec["seed"])
+        states, pads = [obs["state"]], [obs["tactile"]]
+        for a in tr["actions"]:
+            obs, *_ = env.step(a)
+            states.append(obs["state"])
+            pads.append(obs["tactile"])
+    finally:
+        env.close()
+    assert np.allclose(np.stack(states), tr["state"], atol=1e-5) and np.allclose(np.stack(pads), tr["tactile"], atol=1e-5)
 
 
 @pytest.mark.slow
@@ -179,6 +212,8 @@ def test_user_errors_exit_2_with_one_sentence(dataset, trained, tmp_path, capsys
          "--seed"),
         (["eval", "--ckpt", ckpt, "--tasks", "peg", "--trials", "1", "--record", "/proc/foretac_gifs",
           "--out", str(tmp_path / "o")], "--record"),
+        (["eval", "--ckpt", ckpt, "--tasks", "peg", "--trials", "1", "--trace", str(SMOKE),
+          "--out", str(tmp_path / "o")], "--trace"),
         (["collect", "--tasks", "peg", "--episodes", "1", "--workers", "1000000000", "--out", str(tmp_path / "o")],
          "--workers"),
         (["collect", "--tasks", "peg", "--episodes", "1", "--seed", "1000", "--out", str(tmp_path / "o")], "--seed"),
