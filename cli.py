@@ -77,8 +77,10 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
                    help="with --policy: the expected fraction of steps the policy drives (default: 0.25)")
     p.add_argument("--perturb", type=float, default=None, metavar="SHARE",
                    help="sim: instead of a policy, the teacher's own action displaced in bursts of 10-30 steps over "
-                        "this expected fraction of the steps (1-4 mm of the grasp point, 0.5-2.5 mm of finger travel, "
-                        "held for the burst; in contact too); the recorded actions stay the teacher's")
+                        "this expected fraction of the steps (0.5-2 mm of the grasp point, 0.25-1.5 mm of finger "
+                        "travel, held for the burst; in contact too); the recorded actions stay the teacher's")
+    p.add_argument("--perturb-mm", default=None, metavar="LO,HI",
+                   help="with --perturb: the range of the grasp point's offset in mm (default: 0.5,2)")
     p.add_argument("--env", choices=("sim", "real"), default="sim", help="a simulator expert, or a person on the real cell")
     p.add_argument("--robot", default="configs/robot.yaml", help="robot config for --env real")
     p.add_argument("--mode", choices=("freedrive", "external"), default="freedrive",
@@ -225,8 +227,16 @@ def cmd_collect(args: argparse.Namespace) -> int:
         raise UserError("--tail only applies to the simulator's teacher; drop it with --env real.")
     if args.env == "real" and args.policy:
         raise UserError("--policy only applies to the simulator's teacher; drop it with --env real.")
-    if args.env == "real" and args.perturb is not None:
-        raise UserError("--perturb only applies to the simulator's teacher; drop it with --env real.")
+    if args.env == "real" and (args.perturb is not None or args.perturb_mm is not None):
+        raise UserError("--perturb and --perturb-mm only apply to the simulator's teacher; drop them with --env real.")
+    perturb_mm = None
+    if args.perturb_mm is not None:
+        try:
+            perturb_mm = tuple(float(x) for x in args.perturb_mm.split(","))
+        except ValueError:
+            perturb_mm = ()
+        if len(perturb_mm) != 2:
+            raise UserError(f"--perturb-mm must be two numbers LO,HI in millimetres, e.g. 2,6; got {args.perturb_mm!r}.")
     if args.policy_share is not None and not args.policy:
         raise UserError("--policy-share is the share of steps a --policy drives; pass --policy CKPT with it, or drop it.")
     if args.env == "real":
@@ -246,7 +256,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
                               condition=args.condition, image_size=args.image_size, progress=not args.no_progress,
                               sim_config=sim_config or None, expert=args.expert, tail=args.tail,
                               policy=args.policy, policy_share=0.25 if args.policy_share is None else args.policy_share,
-                              perturb=args.perturb)
+                              perturb=args.perturb, perturb_mm=perturb_mm)
     print(format_table(["task", "episodes", "attempts", "expert", "failed attempts"],
                        [[task, r["episodes"], r["attempts"], f"{r['success_rate']:.0%}",
                          ", ".join(f"{n} {why}" for why, n in r["failures"].items()) or "-"]

@@ -50,6 +50,7 @@ ATTEMPTS_NAME = "attempts.jsonl"  # one line per finished collect attempt, appen
 ATTEMPTS_PER_TASK = 100_000  # seed block of one task; also the upper bound on attempts per task
 MAX_IMAGE_SIZE = 256  # px: 600 steps x 2 cameras x 256² RGB = 236 MB held per episode and worker
 MAX_TAIL = 100  # steps past a success that `collect --tail` may record: five chunks
+MAX_PERTURB_MM = 20.0  # largest grasp-point offset of `collect --perturb-mm`: a task's working area is a few cm
 MAX_SEED = 1000  # `collect --seed` below it keeps every attempt seed below 10⁹, where evaluation seeds start
 
 
@@ -324,7 +325,7 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
             env_factory: Callable[[str, str, int], tuple[Any, Any]] = sim.env_and_expert,
             max_attempts_factor: int = 3, sim_config: dict | None = None, expert: str = "tactile",
             tail: int = 0, policy: str | os.PathLike | None = None, policy_share: float = 0.25,
-            perturb: float | None = None) -> dict:
+            perturb: float | None = None, perturb_mm: tuple[float, float] | None = None) -> dict:
     """Record `episodes` successful demonstrations of `expert` (tasks.MODES) for each task into `out`
     and write meta.json.
 
@@ -337,7 +338,7 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
     `policy`: a checkpoint of `cli.py train` that drives `policy_share` of the steps in bursts while the
     teacher labels them (`PolicyBursts`); only episodes that still succeed are kept, as always. `perturb`:
     instead of a policy, the teacher's own action displaced in bursts over that expected share of the steps
-    (`PerturbedBursts`, with its default sizes).
+    (`PerturbedBursts`); `perturb_mm` (lo, hi) replaces its default grasp-point offsets of 0.5-2 mm.
     Returns a summary: per task episodes / attempts / expert success rate, and the timing.
     """
     tasks = list(dict.fromkeys(tasks))
@@ -377,6 +378,8 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
         env_factory = functools.partial(sim.env_and_expert, sim_config=dict(sim_config or {}), expert=expert)
     elif sim_config:
         raise UserError("sim_config only applies to the simulator; pass it without a custom env_factory.")
+    if perturb_mm is not None and perturb is None:
+        raise UserError("--perturb-mm sizes the bursts of --perturb; pass --perturb SHARE with it, or drop it.")
     if policy is not None and perturb is not None:
         raise UserError("--perturb and --policy both drive the arm in bursts; pass one of them.")
     policy_run = None
@@ -392,7 +395,14 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
         if isinstance(perturb, bool) or not isinstance(perturb, (int, float)) or not 0.0 < perturb <= 0.75:
             raise UserError(f"--perturb must lie in (0, 0.75], got {perturb!r}: it is the fraction of steps in "
                             f"perturbed bursts, and the teacher needs the rest to lead the arm back.")
-        b = PerturbedBursts(float(perturb))
+        sizes = {}
+        if perturb_mm is not None:
+            lo, hi = (float(x) for x in perturb_mm)
+            if not (0.0 < lo <= hi <= MAX_PERTURB_MM):
+                raise UserError(f"--perturb-mm must be LO,HI with 0 < LO <= HI <= {MAX_PERTURB_MM:g} (millimetres of "
+                                f"the grasp point), got {lo:g},{hi:g}.")
+            sizes["tcp_mm"] = (lo, hi)
+        b = PerturbedBursts(float(perturb), **sizes)
         perturb_run = {"share": b.share, "length": list(b.length), "tcp_mm": list(b.tcp_mm), "grip_mm": list(b.grip_mm)}
     # the episode key counting the steps driven in bursts (None: no bursts)
     count_key = (PolicyBursts.count_key if policy_run is not None else

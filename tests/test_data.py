@@ -837,7 +837,18 @@ def test_collect_refuses_a_bad_perturb_before_making_a_folder(tmp_path, capsys):
         run_collect(out, episodes=1, perturb=0.25)
     assert not out.exists()
     assert cli.main(["collect", "--env", "real", "--perturb", "0.25", "--out", str(out)]) == 2
-    assert "--perturb only applies to the simulator" in capsys.readouterr().err
+    assert "--perturb and --perturb-mm only apply to the simulator" in capsys.readouterr().err
+    assert cli.main(["collect", "--env", "real", "--perturb-mm", "2,6", "--out", str(out)]) == 2
+    assert "only apply to the simulator" in capsys.readouterr().err
+    for mm in ((0.0, 2.0), (3.0, 2.0), (1.0, 25.0), (float("nan"), 2.0)):
+        with pytest.raises(UserError, match="--perturb-mm must be LO,HI"):
+            collect.collect(["peg"], 1, out, image_size=16, progress=False, perturb=0.25, perturb_mm=mm)
+    with pytest.raises(UserError, match="pass --perturb SHARE with it"):
+        collect.collect(["peg"], 1, out, image_size=16, progress=False, perturb_mm=(2.0, 6.0))
+    for bad in ("2", "2,x", "1,2,3"):
+        assert cli.main(["collect", "--perturb", "0.25", "--perturb-mm", bad, "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert "--perturb-mm must be two numbers" in err and len(err.strip().splitlines()) == 1
     assert not out.exists()
 
 
@@ -855,6 +866,13 @@ def test_collect_perturb_is_recorded_and_guards_resume(tmp_path):
     with pytest.raises(UserError, match="perturb="):
         collect.collect(["peg"], 1, out, workers=1, image_size=16, progress=False, perturb=0.5,
                         sim_config={"pose_scale": 0.0})
+    with pytest.raises(UserError, match="perturb="):  # other burst sizes are another setting too
+        collect.collect(["peg"], 1, out, workers=1, image_size=16, progress=False, perturb=0.25,
+                        perturb_mm=(2.0, 6.0), sim_config={"pose_scale": 0.0})
+    big = tmp_path / "big"
+    collect.collect(["peg"], 1, big, workers=1, image_size=16, progress=False, perturb=0.25, perturb_mm=(2.0, 6.0),
+                    sim_config={"pose_scale": 0.0})
+    assert data.read_metadata(big)["settings"]["perturb"]["tcp_mm"] == [2.0, 6.0]
 
 
 def test_collect_refuses_a_bad_policy_before_making_a_folder(tmp_path):
