@@ -279,6 +279,8 @@ def merge_folders(sources: Sequence[str | os.PathLike], out: str | os.PathLike,
     """One data folder `out` from the episodes of several (DAgger's aggregation: demonstrations plus
     `collect --policy` episodes); `episodes` per task from each source (its first ones by seed), one count
     for every source or one per source (e.g. 35 demonstrations and 12 from each of three drivers), or all.
+    A source that holds none of a task gives none of it: a task collected on its own with other settings
+    (`collect --perturb-mm`) merges with folders of the other tasks.
 
     The episode files are hard-linked where the file system allows, else copied, into a temporary folder
     renamed onto `out` when whole; its meta.json lists for each episode the source it came from, and its `settings` name every source's. Sources
@@ -318,6 +320,8 @@ def merge_folders(sources: Sequence[str | os.PathLike], out: str | os.PathLike,
     for i, (m, n) in enumerate(zip(metas, counts)):
         for task in tasks:
             eps = sorted((e for e in m["episodes"] if e["task"] == task), key=lambda e: e["seed"])
+            if not eps and any(e["task"] != task for e in m["episodes"]):
+                continue  # a folder of other tasks (one task collected with its own settings) gives none of this one
             if n is not None and len(eps) < n:
                 raise UserError(f"'{m['folder']}' holds {len(eps)} episodes of {task}, fewer than the {n} asked "
                                 f"of it (--episodes); ask for fewer or collect more.")

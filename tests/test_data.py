@@ -908,6 +908,10 @@ def test_merge_takes_the_first_episodes_of_each_folder_and_refuses_what_does_not
     for task in ("peg", "chip"):
         assert [sum(e["task"] == task and e["source"] == i for e in uneven["episodes"]) for i in (0, 1)] == [3, 1]
     assert [m["episodes"] for m in uneven["settings"]["merged"]] == [3, 1]
+    pegs = tmp_path / "pegs"  # one task on its own (e.g. collected with other burst sizes)
+    collect.collect(["peg"], 3, pegs, seed=3, image_size=IMG, progress=False, env_factory=fake_factory)
+    mixed = data.merge_folders([a, pegs], tmp_path / "apegs", episodes=2)
+    assert [(e["task"], e["source"]) for e in mixed["episodes"]] == [("chip", 0)] * 2 + [("peg", 0)] * 2 + [("peg", 1)] * 2
     train_files, val_files = data.split_episodes(meta, 0.25, seed=0)
     assert len(train_files) + len(val_files) == 8
     other = tmp_path / "other"
