@@ -81,6 +81,9 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
                         "travel, held for the burst; in contact too); the recorded actions stay the teacher's")
     p.add_argument("--perturb-mm", default=None, metavar="LO,HI",
                    help="with --perturb: the range of the grasp point's offset in mm (default: 0.5,2)")
+    p.add_argument("--perturb-free-mm", default=None, metavar="LO,HI",
+                   help="with --perturb: another range (mm) while the teacher is in a free-space move (default: as "
+                        "--perturb-mm)")
     p.add_argument("--env", choices=("sim", "real"), default="sim", help="a simulator expert, or a person on the real cell")
     p.add_argument("--robot", default="configs/robot.yaml", help="robot config for --env real")
     p.add_argument("--mode", choices=("freedrive", "external"), default="freedrive",
@@ -215,6 +218,17 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_speed)
 
 
+def _mm_range(value: str | None, flag: str) -> tuple[float, float] | None:
+    """'LO,HI' of a --perturb size flag -> (lo, hi); collect.collect checks the range."""
+    if value is None:
+        return None
+    try:
+        lo, hi = (float(x) for x in value.split(","))
+    except ValueError:
+        raise UserError(f"{flag} must be two numbers LO,HI in millimetres, e.g. 2,6; got {value!r}.") from None
+    return lo, hi
+
+
 def cmd_collect(args: argparse.Namespace) -> int:
     import collect
     import data
@@ -227,16 +241,10 @@ def cmd_collect(args: argparse.Namespace) -> int:
         raise UserError("--tail only applies to the simulator's teacher; drop it with --env real.")
     if args.env == "real" and args.policy:
         raise UserError("--policy only applies to the simulator's teacher; drop it with --env real.")
-    if args.env == "real" and (args.perturb is not None or args.perturb_mm is not None):
-        raise UserError("--perturb and --perturb-mm only apply to the simulator's teacher; drop them with --env real.")
-    perturb_mm = None
-    if args.perturb_mm is not None:
-        try:
-            perturb_mm = tuple(float(x) for x in args.perturb_mm.split(","))
-        except ValueError:
-            perturb_mm = ()
-        if len(perturb_mm) != 2:
-            raise UserError(f"--perturb-mm must be two numbers LO,HI in millimetres, e.g. 2,6; got {args.perturb_mm!r}.")
+    if args.env == "real" and (args.perturb, args.perturb_mm, args.perturb_free_mm) != (None, None, None):
+        raise UserError("--perturb and its sizes only apply to the simulator's teacher; drop them with --env real.")
+    perturb_mm, perturb_free_mm = (_mm_range(v, flag) for v, flag in ((args.perturb_mm, "--perturb-mm"),
+                                                                       (args.perturb_free_mm, "--perturb-free-mm")))
     if args.policy_share is not None and not args.policy:
         raise UserError("--policy-share is the share of steps a --policy drives; pass --policy CKPT with it, or drop it.")
     if args.env == "real":
@@ -256,7 +264,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
                               condition=args.condition, image_size=args.image_size, progress=not args.no_progress,
                               sim_config=sim_config or None, expert=args.expert, tail=args.tail,
                               policy=args.policy, policy_share=0.25 if args.policy_share is None else args.policy_share,
-                              perturb=args.perturb, perturb_mm=perturb_mm)
+                              perturb=args.perturb, perturb_mm=perturb_mm, perturb_free_mm=perturb_free_mm)
     print(format_table(["task", "episodes", "attempts", "expert", "failed attempts"],
                        [[task, r["episodes"], r["attempts"], f"{r['success_rate']:.0%}",
                          ", ".join(f"{n} {why}" for why, n in r["failures"].items()) or "-"]

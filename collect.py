@@ -107,7 +107,7 @@ class PolicyBursts(_BurstTiming):
     def begin(self) -> None:
         pass
 
-    def drive(self, obs: dict, action: np.ndarray) -> np.ndarray:
+    def drive(self, obs: dict, action: np.ndarray, free: bool = False) -> np.ndarray:
         return np.asarray(self.policy.act(obs), dtype=np.float32)  # [A], the learner's
 
     def follow(self, obs: dict) -> None:
@@ -123,29 +123,38 @@ class PerturbedBursts(_BurstTiming):
     detours of `tasks.Expert`, these also press deeper into a board, squeeze a chip harder or softer, push a
     peg against the hole's rim: the sort of error a learned policy makes in contact, with the teacher's
     answer to it, and without a trained policy to make it. `grip_per_m`: gripper command per metre of finger
-    travel (2 / stroke), set from the cell. Its draws come from the episode seed, on a stream of their own."""
+    travel (2 / stroke), set from the cell. Its draws come from the episode seed, on a stream of their own.
+
+    `free_mm`: while the teacher is in a free-space move (`tasks.Expert.free_space`, the moves on which it may
+    make its own detours), the grasp point is displaced this far instead, along the same direction: a
+    learner's errors there are centimetres (a long approach that falls short), in contact a millimetre or
+    two, and DART's noise should match the learner's errors where they happen."""
 
     share: float
     length: tuple[int, int] = (10, 30)
     tcp_mm: tuple[float, float] = (0.5, 2.0)
     grip_mm: tuple[float, float] = (0.25, 1.5)
     grip_per_m: float = 2 / 0.085
+    free_mm: tuple[float, float] | None = None
     count_key = "perturbed_steps"
 
     def reset(self, seed: int) -> None:
         self.rng = np.random.default_rng([seed, 3])
-        self.offset, self.grip_offset = np.zeros(3), 0.0
+        self.offset, self.free_offset, self.grip_offset = np.zeros(3), np.zeros(3), 0.0
 
     def begin(self) -> None:
         d = self.rng.normal(size=3)
         d[2] *= 0.25  # mostly sideways, so that a burst seldom drives a held object into the surface below it
         self.offset = d * self.rng.uniform(*self.tcp_mm) * 1e-3 / np.linalg.norm(d)  # [3] m
         self.grip_offset = float(self.rng.choice((-1.0, 1.0)) * self.rng.uniform(*self.grip_mm) * 1e-3 * self.grip_per_m)
+        if self.free_mm is not None:  # drawn last: without free_mm the draws above are those of older folders
+            self.free_offset = d * self.rng.uniform(*self.free_mm) * 1e-3 / np.linalg.norm(d)  # [3] m
 
-    def drive(self, obs: dict, action: np.ndarray) -> np.ndarray:
+    def drive(self, obs: dict, action: np.ndarray, free: bool = False) -> np.ndarray:
         q = np.asarray(action[:6], dtype=float)  # [6] the teacher's joint targets
         p, R = tcp_pose(q)  # [3], [3, 3]
-        return np.append(ur_ik(p + self.offset, R, q), action[6] + self.grip_offset).astype(np.float32)  # [A]
+        offset = self.free_offset if free and self.free_mm is not None else self.offset  # [3] m
+        return np.append(ur_ik(p + offset, R, q), action[6] + self.grip_offset).astype(np.float32)  # [A]
 
     def follow(self, obs: dict) -> None:
         pass
@@ -181,7 +190,8 @@ def record_attempt(env: Any, expert: Any, task: str, seed: int, teacher: str, ta
                 left = int(rng.integers(lo, hi + 1))
                 bursts.begin()
             if left > 0:
-                action = bursts.drive(obs, action)  # [A], executed; the label stays the teacher's
+                # [A], executed; the label stays the teacher's
+                action = bursts.drive(obs, action, free=bool(getattr(expert, "free_space", False)))
                 left, burst_steps = left - 1, burst_steps + 1
             else:
                 bursts.follow(obs)
@@ -261,8 +271,10 @@ class _AttemptRunner:
                 raise UserError(f"checkpoint '{policy['ckpt']}' changed while collecting; rerun when it is written.")
             self.bursts = PolicyBursts(loaded, policy["share"])
         elif perturb is not None:
+            free = perturb.get("free_mm")  # absent from the settings of folders collected without it
             self.bursts = PerturbedBursts(perturb["share"], length=tuple(perturb["length"]),
-                                          tcp_mm=tuple(perturb["tcp_mm"]), grip_mm=tuple(perturb["grip_mm"]))
+                                          tcp_mm=tuple(perturb["tcp_mm"]), grip_mm=tuple(perturb["grip_mm"]),
+                                          free_mm=None if free is None else tuple(free))
 
     def run(self, job: tuple[str, int, int]) -> dict:
         task, attempt, seed = job
@@ -325,7 +337,8 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
             env_factory: Callable[[str, str, int], tuple[Any, Any]] = sim.env_and_expert,
             max_attempts_factor: int = 3, sim_config: dict | None = None, expert: str = "tactile",
             tail: int = 0, policy: str | os.PathLike | None = None, policy_share: float = 0.25,
-            perturb: float | None = None, perturb_mm: tuple[float, float] | None = None) -> dict:
+            perturb: float | None = None, perturb_mm: tuple[float, float] | None = None,
+            perturb_free_mm: tuple[float, float] | None = None) -> dict:
     """Record `episodes` successful demonstrations of `expert` (tasks.MODES) for each task into `out`
     and write meta.json.
 
@@ -338,7 +351,8 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
     `policy`: a checkpoint of `cli.py train` that drives `policy_share` of the steps in bursts while the
     teacher labels them (`PolicyBursts`); only episodes that still succeed are kept, as always. `perturb`:
     instead of a policy, the teacher's own action displaced in bursts over that expected share of the steps
-    (`PerturbedBursts`); `perturb_mm` (lo, hi) replaces its default grasp-point offsets of 0.5-2 mm.
+    (`PerturbedBursts`); `perturb_mm` (lo, hi) replaces its default grasp-point offsets of 0.5-2 mm, and
+    `perturb_free_mm` (lo, hi) sets other ones for the teacher's free-space moves (`PerturbedBursts.free_mm`).
     Returns a summary: per task episodes / attempts / expert success rate, and the timing.
     """
     tasks = list(dict.fromkeys(tasks))
@@ -378,8 +392,9 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
         env_factory = functools.partial(sim.env_and_expert, sim_config=dict(sim_config or {}), expert=expert)
     elif sim_config:
         raise UserError("sim_config only applies to the simulator; pass it without a custom env_factory.")
-    if perturb_mm is not None and perturb is None:
-        raise UserError("--perturb-mm sizes the bursts of --perturb; pass --perturb SHARE with it, or drop it.")
+    if (perturb_mm is not None or perturb_free_mm is not None) and perturb is None:
+        raise UserError("--perturb-mm and --perturb-free-mm size the bursts of --perturb; pass --perturb SHARE with "
+                        "them, or drop them.")
     if policy is not None and perturb is not None:
         raise UserError("--perturb and --policy both drive the arm in bursts; pass one of them.")
     policy_run = None
@@ -396,14 +411,17 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
             raise UserError(f"--perturb must lie in (0, 0.75], got {perturb!r}: it is the fraction of steps in "
                             f"perturbed bursts, and the teacher needs the rest to lead the arm back.")
         sizes = {}
-        if perturb_mm is not None:
-            lo, hi = (float(x) for x in perturb_mm)
-            if not (0.0 < lo <= hi <= MAX_PERTURB_MM):
-                raise UserError(f"--perturb-mm must be LO,HI with 0 < LO <= HI <= {MAX_PERTURB_MM:g} (millimetres of "
-                                f"the grasp point), got {lo:g},{hi:g}.")
-            sizes["tcp_mm"] = (lo, hi)
+        for key, flag, mm in (("tcp_mm", "--perturb-mm", perturb_mm), ("free_mm", "--perturb-free-mm", perturb_free_mm)):
+            if mm is not None:
+                lo, hi = (float(x) for x in mm)
+                if not (0.0 < lo <= hi <= MAX_PERTURB_MM):
+                    raise UserError(f"{flag} must be LO,HI with 0 < LO <= HI <= {MAX_PERTURB_MM:g} (millimetres of "
+                                    f"the grasp point), got {lo:g},{hi:g}.")
+                sizes[key] = (lo, hi)
         b = PerturbedBursts(float(perturb), **sizes)
         perturb_run = {"share": b.share, "length": list(b.length), "tcp_mm": list(b.tcp_mm), "grip_mm": list(b.grip_mm)}
+        if b.free_mm is not None:  # recorded only when set, so that folders collected without it resume as before
+            perturb_run["free_mm"] = list(b.free_mm)
     # the episode key counting the steps driven in bursts (None: no bursts)
     count_key = (PolicyBursts.count_key if policy_run is not None else
                  PerturbedBursts.count_key if perturb_run is not None else None)

@@ -616,6 +616,7 @@ class Expert:
         self.q = np.asarray(obs["state"][:6], dtype=float)
         self.tcp, self.yaw, self.grip = t.start_tcp.copy(), t.start_yaw, t.start_grip
         self.offset = np.zeros(3)  # transient perturbation of the commanded TCP (a detour)
+        self.free_space = False  # inside a free-space move (`_move(perturb=True)`), read by collect.PerturbedBursts
         self.dt = 1.0 / env.fps
         self.obs = obs
         self._script = getattr(self, f"_script_{env.task_name}")()
@@ -653,6 +654,7 @@ class Expert:
             d = np.append(self.rng.normal(size=2), 0.0)
             d *= self.rng.uniform(*self.FINE_SIZE) / np.linalg.norm(d)
             bump = (d, 0, max(2, int(0.8 * n)))  # back on the path before the last fifth of the move
+        self.free_space = perturb
         for i in range(1, n + 1):
             s = i / n
             s = s * s * (3 - 2 * s)
@@ -661,7 +663,7 @@ class Expert:
                 d, a, b = bump
                 self.offset = d * math.sin(math.pi * (i - a) / (b - a)) if a <= i < b else np.zeros(3)
             yield self._action()
-        self.offset = np.zeros(3)
+        self.offset, self.free_space = np.zeros(3), False
 
     def _hold(self, n: int) -> Iterator[np.ndarray]:
         for _ in range(n):

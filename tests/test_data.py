@@ -801,6 +801,21 @@ def test_perturbed_bursts_displace_the_teachers_action_and_record_it_unchanged()
     b.reset(5)
     b.begin()
     assert np.array_equal(b.offset, draws[0][0]) and b.grip_offset == draws[0][1]
+    # free_mm: in the teacher's free-space moves a larger offset along the same direction, drawn after the
+    # others (a burst's draws without it are those of folders collected before it)
+    f = collect.PerturbedBursts(0.25, grip_per_m=2 / 0.085, free_mm=(4.0, 12.0))
+    f.reset(5)
+    for i in range(10):
+        f.begin()
+        o = f.offset
+        if i == 0:
+            assert np.array_equal(o, draws[0][0]) and f.grip_offset == draws[0][1]
+        assert 4.0 - 1e-9 <= 1e3 * np.linalg.norm(f.free_offset) <= 12.0 + 1e-9
+        assert np.allclose(f.free_offset / np.linalg.norm(f.free_offset), o / np.linalg.norm(o))
+        p_free = tcp_pose(f.drive({}, action, free=True)[:6].astype(float))[0]
+        p_contact = tcp_pose(f.drive({}, action, free=False)[:6].astype(float))[0]
+        assert np.allclose(p_free - p0, f.free_offset, atol=5e-5) and np.allclose(p_contact - p0, o, atol=2e-5)
+    assert np.array_equal(b.drive({}, action, free=True), b.drive({}, action))  # without free_mm: one size
 
     class HomeEnv(FakeEnv):  # the joints near the UR's home, where the IK is well conditioned
         def reset(self, seed):
@@ -824,6 +839,42 @@ def test_perturbed_bursts_displace_the_teachers_action_and_record_it_unchanged()
     assert not np.allclose(plain["state"], ep["state"])  # the perturbed actions were executed
 
 
+def test_perturbed_bursts_take_the_free_space_size_in_the_teachers_free_space_moves():
+    """record_attempt hands the teacher's `free_space` flag of each step to the burst driver; the real peg
+    teacher raises it in its long approach (a `_move(perturb=True)`) and lowers it before the last approach."""
+    seen = []
+
+    class Spy(collect.PerturbedBursts):
+        def drive(self, obs, action, free=False):
+            seen.append(free)
+            return action
+
+    class FlagExpert(FakeExpert):
+        def act(self, obs):
+            self.free_space = len(seen) % 2 == 0
+            return super().act(obs)
+
+    env = FakeEnv("peg")
+    collect.record_attempt(env, FlagExpert(env), "peg", seed=3, teacher="tactile", bursts=Spy(0.5))
+    assert len(seen) >= 4 and set(seen) == {True, False} and all(f == (i % 2 == 0) for i, f in enumerate(seen))
+
+    env, expert = sim.env_and_expert("peg", "normal", 16, sim_config={"pose_scale": 0.0})
+    try:
+        obs, _ = env.reset(seed=0)
+        expert.reset()
+        flags, z = [], []
+        for _ in range(110):
+            a = expert.act(obs)
+            flags.append(expert.free_space)
+            z.append(expert.tcp[2])
+            obs, *_ = env.step(a)
+    finally:
+        env.close()
+    end = flags.index(False)  # the approach to 4 cm above the block, then the last approach
+    assert end > 30 and all(flags[:end]) and not any(flags[end:])
+    assert abs(z[end - 1] - z[0]) > 0.05 and z[-1] < z[end - 1]
+
+
 def test_collect_refuses_a_bad_perturb_before_making_a_folder(tmp_path, capsys):
     import cli
 
@@ -837,18 +888,22 @@ def test_collect_refuses_a_bad_perturb_before_making_a_folder(tmp_path, capsys):
         run_collect(out, episodes=1, perturb=0.25)
     assert not out.exists()
     assert cli.main(["collect", "--env", "real", "--perturb", "0.25", "--out", str(out)]) == 2
-    assert "--perturb and --perturb-mm only apply to the simulator" in capsys.readouterr().err
+    assert "--perturb and its sizes only apply to the simulator" in capsys.readouterr().err
     assert cli.main(["collect", "--env", "real", "--perturb-mm", "2,6", "--out", str(out)]) == 2
     assert "only apply to the simulator" in capsys.readouterr().err
     for mm in ((0.0, 2.0), (3.0, 2.0), (1.0, 25.0), (float("nan"), 2.0)):
         with pytest.raises(UserError, match="--perturb-mm must be LO,HI"):
             collect.collect(["peg"], 1, out, image_size=16, progress=False, perturb=0.25, perturb_mm=mm)
-    with pytest.raises(UserError, match="pass --perturb SHARE with it"):
-        collect.collect(["peg"], 1, out, image_size=16, progress=False, perturb_mm=(2.0, 6.0))
-    for bad in ("2", "2,x", "1,2,3"):
-        assert cli.main(["collect", "--perturb", "0.25", "--perturb-mm", bad, "--out", str(out)]) == 2
-        err = capsys.readouterr().err
-        assert "--perturb-mm must be two numbers" in err and len(err.strip().splitlines()) == 1
+    for kw in ({"perturb_mm": (2.0, 6.0)}, {"perturb_free_mm": (4.0, 12.0)}):
+        with pytest.raises(UserError, match="pass --perturb SHARE with them"):
+            collect.collect(["peg"], 1, out, image_size=16, progress=False, **kw)
+    with pytest.raises(UserError, match="--perturb-free-mm must be LO,HI"):
+        collect.collect(["peg"], 1, out, image_size=16, progress=False, perturb=0.25, perturb_free_mm=(12.0, 4.0))
+    for flag in ("--perturb-mm", "--perturb-free-mm"):
+        for bad in ("2", "2,x", "1,2,3"):
+            assert cli.main(["collect", "--perturb", "0.25", flag, bad, "--out", str(out)]) == 2
+            err = capsys.readouterr().err
+            assert f"{flag} must be two numbers" in err and len(err.strip().splitlines()) == 1
     assert not out.exists()
 
 
@@ -873,6 +928,14 @@ def test_collect_perturb_is_recorded_and_guards_resume(tmp_path):
     collect.collect(["peg"], 1, big, workers=1, image_size=16, progress=False, perturb=0.25, perturb_mm=(2.0, 6.0),
                     sim_config={"pose_scale": 0.0})
     assert data.read_metadata(big)["settings"]["perturb"]["tcp_mm"] == [2.0, 6.0]
+    free = tmp_path / "free"  # the free-space size reaches the workers' bursts: the same seed, another episode
+    collect.collect(["peg"], 1, free, workers=1, image_size=16, progress=False, perturb=0.25,
+                    perturb_free_mm=(4.0, 12.0), sim_config={"pose_scale": 0.0})
+    assert data.read_metadata(free)["settings"]["perturb"]["free_mm"] == [4.0, 12.0]
+    assert "free_mm" not in meta["settings"]["perturb"]
+    (a,), (b,) = (data.metadata_files(data.read_metadata(f)) for f in (out, free))
+    sa, sb = (data.load_episode(f, keys=("state",))["state"] for f in (a, b))
+    assert sa.shape != sb.shape or np.abs(sa - sb).max() > 1e-3
 
 
 def test_collect_refuses_a_bad_policy_before_making_a_folder(tmp_path):
