@@ -180,6 +180,8 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="runs/demo", help="folder for data, checkpoints and results")
     p.add_argument("--from-scratch", action="store_true",
                    help="collect, train and evaluate (about 10 minutes) instead of evaluating the shipped checkpoint")
+    p.add_argument("--steps", type=int, default=None,
+                   help="with --from-scratch: training steps (default: 3000; results/ compares 6000, which takes twice as long)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.set_defaults(func=cmd_demo)
 
@@ -396,8 +398,12 @@ def cmd_select(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     import pipeline
 
+    if args.steps is not None and not args.from_scratch:
+        raise UserError("--steps sets the training of `demo --from-scratch`; add --from-scratch, or drop --steps.")
+    if args.steps is not None and args.steps < 1:
+        raise UserError(f"--steps must be a positive number of training steps, got {args.steps}.")
     if args.from_scratch or not pipeline.SHIPPED.is_file():
-        pipeline.demo(args.out, device=args.device)
+        pipeline.demo(args.out, device=args.device, settings=None if args.steps is None else {"steps": args.steps})
     else:
         pipeline.demo_checkpoint(args.out, device=args.device)
     return 0

@@ -103,7 +103,11 @@ def demo(out_dir: str | Path, device: str = "auto", settings: dict | None = None
     print(f"[2/3] training {s['variant']} for {s['steps']} steps -> {run}")
     last = run / "last.pt"
     resume = last.exists()
-    if not (resume and foretac.read_checkpoint(last)["step"] >= cfg.train.steps):
+    ck = foretac.read_checkpoint(last) if resume else None
+    if ck is not None and train.settings_changed(ck, cfg):  # e.g. another --steps: neither resumed nor reused
+        raise UserError(f"'{run}' holds a run of another demo setting ({', '.join(train.settings_changed(ck, cfg))}); "
+                        f"pass another --out, or delete '{run}'.")
+    if not (ck is not None and ck["step"] >= cfg.train.steps):
         train.train(data_dir, run, cfg, resume=resume, progress=progress)
     print(f"[3/3] evaluating {s['trials']} closed-loop trials per task -> {run / 'eval_normal'}")
     res = evaluate.evaluate(last, s["tasks"], s["trials"], run / "eval_normal", device=device, progress=progress,

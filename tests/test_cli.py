@@ -159,6 +159,8 @@ def test_user_errors_exit_2_with_one_sentence(dataset, trained, tmp_path, capsys
         (["bench", "--preset", "quick", "--variants", "foretac,gpt", "--out", str(tmp_path / "o")], "gpt"),
         (["bench", "--preset", "quick", "--train-seeds", "0", "--out", str(tmp_path / "o")], "--train-seeds"),
         (["experts", "--modes", "oracle,psychic"], "psychic"),
+        (["demo", "--steps", "6000", "--out", str(tmp_path / "o")], "--from-scratch"),
+        (["demo", "--from-scratch", "--steps", "0", "--out", str(tmp_path / "o")], "--steps must be a positive"),
         (["experts", "--sim-set", "pose_sclae=0"], "pose_sclae"),
         (["collect", "--tasks", "peg", "--episodes", "1", "--expert", "psychic", "--out", str(tmp_path / "o")], "psychic"),
         (["eval", "--ckpt", ckpt, "--tasks", "peg", "--trials", "0", "--out", str(tmp_path / "o")], "--trials"),

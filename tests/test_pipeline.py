@@ -925,6 +925,10 @@ def test_demo_runs_every_stage_with_its_sim_settings(tmp_path, monkeypatch):
     pipeline._merge_once([tmp_path / "demos", tmp_path / "perturbed"], tmp_path / "data", [1, 1])  # the same: kept
     with pytest.raises(UserError, match="another demo setting"):
         pipeline._merge_once([tmp_path / "demos", tmp_path / "perturbed"], tmp_path / "data", [1, 2])
+    # a rerun with other training steps neither resumes the run nor evaluates it as if it were of these steps
+    with pytest.raises(UserError, match=r"another demo setting \(.*steps"):
+        pipeline.demo(tmp_path, device="cpu", settings={**settings, "steps": 3}, progress=False)
+    assert foretac.read_checkpoint(tmp_path / "foretac" / "last.pt")["step"] == 2
     # a rerun with other counts is refused before it collects anything into the sources
     monkeypatch.setattr(pipeline.collect, "collect", lambda *a, **k: pytest.fail("collected before the refusal"))
     with pytest.raises(UserError, match="another demo setting"):
