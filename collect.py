@@ -127,8 +127,8 @@ class PerturbedBursts(_BurstTiming):
 
     `free_mm`: while the teacher is in a free-space move (`tasks.Expert.free_space`, the moves on which it may
     make its own detours), the grasp point is displaced this far instead, along the same direction: a
-    learner's errors there are centimetres (a long approach that falls short), in contact a millimetre or
-    two, and DART's noise should match the learner's errors where they happen."""
+    learner's errors there can be several millimetres (a long approach that falls short), in contact they
+    are a millimetre or two, and DART's noise is meant to match the learner's errors where they happen."""
 
     share: float
     length: tuple[int, int] = (10, 30)
