@@ -929,6 +929,8 @@ def test_demo_runs_every_stage_with_its_sim_settings(tmp_path, monkeypatch):
     with pytest.raises(UserError, match=r"another demo setting \(.*steps"):
         pipeline.demo(tmp_path, device="cpu", settings={**settings, "steps": 3}, progress=False)
     assert foretac.read_checkpoint(tmp_path / "foretac" / "last.pt")["step"] == 2
+    with pytest.raises(UserError, match=r"another demo setting \(.*steps"):  # fewer steps: not reused as if of 1
+        pipeline.demo(tmp_path, device="cpu", settings={**settings, "steps": 1}, progress=False)
     # a rerun with other counts is refused before it collects anything into the sources
     monkeypatch.setattr(pipeline.collect, "collect", lambda *a, **k: pytest.fail("collected before the refusal"))
     with pytest.raises(UserError, match="another demo setting"):
