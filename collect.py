@@ -138,6 +138,16 @@ class PerturbedBursts(_BurstTiming):
     free_mm: tuple[float, float] | None = None
     count_key = "perturbed_steps"
 
+    def settings(self) -> dict:
+        """What meta.json records of these bursts, and what `from_settings` rebuilds them from (`free_mm` only
+        when set, so that folders collected without it resume as before; `grip_per_m` comes from the cell)."""
+        d = {"share": self.share, "length": list(self.length), "tcp_mm": list(self.tcp_mm), "grip_mm": list(self.grip_mm)}
+        return d if self.free_mm is None else {**d, "free_mm": list(self.free_mm)}
+
+    @classmethod
+    def from_settings(cls, d: dict) -> "PerturbedBursts":
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
     def reset(self, seed: int) -> None:
         self.rng = np.random.default_rng([seed, 3])
         self.offset, self.free_offset, self.grip_offset = np.zeros(3), np.zeros(3), 0.0
@@ -271,10 +281,7 @@ class _AttemptRunner:
                 raise UserError(f"checkpoint '{policy['ckpt']}' changed while collecting; rerun when it is written.")
             self.bursts = PolicyBursts(loaded, policy["share"])
         elif perturb is not None:
-            free = perturb.get("free_mm")  # absent from the settings of folders collected without it
-            self.bursts = PerturbedBursts(perturb["share"], length=tuple(perturb["length"]),
-                                          tcp_mm=tuple(perturb["tcp_mm"]), grip_mm=tuple(perturb["grip_mm"]),
-                                          free_mm=None if free is None else tuple(free))
+            self.bursts = PerturbedBursts.from_settings(perturb)
 
     def run(self, job: tuple[str, int, int]) -> dict:
         task, attempt, seed = job
@@ -418,10 +425,7 @@ def collect(tasks: Sequence[str], episodes: int, out: str | os.PathLike, workers
                     raise UserError(f"{flag} must be LO,HI with 0 < LO <= HI <= {MAX_PERTURB_MM:g} (millimetres of "
                                     f"the grasp point), got {lo:g},{hi:g}.")
                 sizes[key] = (lo, hi)
-        b = PerturbedBursts(float(perturb), **sizes)
-        perturb_run = {"share": b.share, "length": list(b.length), "tcp_mm": list(b.tcp_mm), "grip_mm": list(b.grip_mm)}
-        if b.free_mm is not None:  # recorded only when set, so that folders collected without it resume as before
-            perturb_run["free_mm"] = list(b.free_mm)
+        perturb_run = PerturbedBursts(float(perturb), **sizes).settings()
     # the episode key counting the steps driven in bursts (None: no bursts)
     count_key = (PolicyBursts.count_key if policy_run is not None else
                  PerturbedBursts.count_key if perturb_run is not None else None)

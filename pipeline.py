@@ -104,9 +104,10 @@ def demo(out_dir: str | Path, device: str = "auto", settings: dict | None = None
     last = run / "last.pt"
     resume = last.exists()
     ck = foretac.read_checkpoint(last) if resume else None
-    if ck is not None and train.settings_changed(ck, cfg):  # e.g. another --steps: neither resumed nor reused
-        raise UserError(f"'{run}' holds a run of another demo setting ({', '.join(train.settings_changed(ck, cfg))}); "
-                        f"pass another --out, or delete '{run}'.")
+    changed = train.settings_changed(ck, cfg) if ck is not None else []
+    if changed:  # e.g. another --steps: neither resumed nor reused
+        raise UserError(f"'{run}' holds a run of another demo setting ({', '.join(changed)}); pass another --out, "
+                        f"or delete '{run}'.")
     if not (ck is not None and ck["step"] >= cfg.train.steps):
         train.train(data_dir, run, cfg, resume=resume, progress=progress)
     print(f"[3/3] evaluating {s['trials']} closed-loop trials per task -> {run / 'eval_normal'}")
