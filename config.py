@@ -91,6 +91,10 @@ class ModelConfig:
     #   stays a small part of a training step on a CPU
     image_shift: int = 2  # training augmentation: each view is translated by up to ± this many pixels
     #   (replicate padding, as in DrQ / Diffusion Policy's random crop); 0 turns it off
+    tactile_scale_aug: float = 0.0  # training augmentation: each sample's tactile readings (its history and
+    #   its future targets alike) multiplied by one factor exp(U(-a, a)), so a = 0.1 is about +-10 %; 0 turns
+    #   it off. Both pads and every frame share the factor, so contact, imbalance and slip keep their pattern
+    #   while the absolute squeeze becomes a poorer cue than the gripper command in the state
     vit_layers: int = 2  # per-view ViT blocks
     vl_layers: int = 2  # blocks over [z_vis; z_lan+pro] (Eq. 1)
     vocab_size: int = 1024  # hashed word buckets; 0 is padding
@@ -172,6 +176,9 @@ class ModelConfig:
                            f"that is a multiple of {2 ** n}, got {self.patch_size}")
         if not 0 <= self.image_shift < self.image_size // 2:
             bad.append(f"image_shift {self.image_shift} must lie in [0, image_size/2)")
+        if not (math.isfinite(self.tactile_scale_aug) and 0.0 <= self.tactile_scale_aug <= 1.0):
+            bad.append(f"tactile_scale_aug {self.tactile_scale_aug} must lie in [0, 1] (a log-scale half width: "
+                       f"0.1 is about +-10 %; 0 turns it off)")
         if self.width % self.n_heads or self.expert_width % self.n_heads:
             bad.append(f"width {self.width} and expert_width {self.expert_width} must be multiples of n_heads {self.n_heads}")
         if not 0.0 <= self.curriculum_switch <= 1.0:

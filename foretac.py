@@ -239,6 +239,21 @@ def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | No
     return out.permute(0, 3, 1, 2).reshape(B, V, C, Hi, Wi)
 
 
+def scale_tactile(batch: dict, half_width: float, generator: torch.Generator | None = None) -> dict:
+    """Each sample's tactile readings times one factor exp(U(−a, a)), a = `half_width`: the history
+    tactile [B, K, F, 7, 4] and, where the batch has them, the future targets tactile_future [B, O, F, 7, 4].
+
+    -> {"tactile": float [B, K, F, 7, 4], "tactile_future": float [B, O, F, 7, 4]} (the keys present).
+    Training-only augmentation (`ModelConfig.tactile_scale_aug`): every frame and both pads of a sample
+    share its factor, so ratios (imbalance, slip, where on the pad) are kept and only the absolute level
+    is blurred, and ΔT̂'s target scales with its input."""
+    tac = batch["tactile"]
+    B = tac.shape[0]
+    u = torch.rand(B, device=tac.device, generator=generator)  # [B]
+    gain = torch.exp((2 * u - 1) * half_width).view(B, 1, 1, 1, 1)  # [B, 1, 1, 1, 1]
+    return {k: batch[k].float() * gain for k in ("tactile", "tactile_future") if k in batch}
+
+
 def _tile(x: torch.Tensor, k: int) -> torch.Tensor:
     """[B, ...] -> [k·B, ...], the batch repeated k times in order (row j·B + b is sample b)."""
     return x.repeat(k, *([1] * (x.dim() - 1)))
@@ -680,6 +695,8 @@ class ForeTacVLA(PolicyModule):
         noise = torch.randn((k * B, H, A), device=actions.device, generator=generator)  # ε [N, H, A]
         if self.training and c.image_shift > 0:  # augmentation, drawn after the flow-matching noise
             batch = {**batch, "images": random_shift(batch["images"], c.image_shift, generator)}
+        if self.training and c.tactile_scale_aug > 0 and "tactile" in batch:  # drawn after the shift
+            batch = {**batch, **scale_tactile(batch, c.tactile_scale_aug, generator)}
         prefix, prefix_mask, delta = self._prefix(batch, batch["tactile_future"] if use_gt else None)
         task = self._task(batch, prefix.device)  # [B, D] or None
         kv = self.expert.prefix_kv(prefix)  # expert_layers × 2 × [B, heads, L, E/heads]

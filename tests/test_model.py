@@ -572,6 +572,8 @@ def test_every_integer_model_field_is_refused_just_outside_its_range(key):
     ("model.stem_channels=[8, 2000]", "stem_channels [8, 2000] must be"),
     ("model.vision_stem=patch", None),  # accepted: 32/16 = 2x2 tokens
     ("model.curriculum_switch=.nan", "curriculum_switch nan"),
+    ("model.tactile_scale_aug=-0.1", "tactile_scale_aug -0.1 must lie in [0, 1]"),
+    ("model.tactile_scale_aug=.nan", "tactile_scale_aug nan must lie"),
     ("train.seed=-1", "seed -1 must lie in 0..4294967295"),
     ("train.batch_size=4097", "batch_size 4097 must lie in 1..4096"),
     ("train.weight_decay=.nan", "weight_decay nan must lie in [0, 1]"),
@@ -666,6 +668,38 @@ def test_image_shift_only_in_training():
     assert loss_with(model, batch, 0.5, seed=3)[1]["action_loss"] == pytest.approx(without, rel=1e-6)
     model.cfg.image_shift = 3
     assert loss_with(model, batch, 0.5, seed=3)[1]["action_loss"] == pytest.approx(without, rel=1e-6)
+
+
+def test_scale_tactile_multiplies_each_sample_by_one_factor_within_the_band():
+    """History and future of a sample share one factor in [e^-a, e^a]; samples get different factors."""
+    B, a = 64, 0.1
+    batch = {"tactile": torch.rand(B, 10, 2, 7, 4, generator=gen(1)) + 0.1,
+             "tactile_future": torch.rand(B, 4, 2, 7, 4, generator=gen(2)) + 0.1}
+    out = foretac.scale_tactile(batch, a, gen(3))
+    ratio_hist = out["tactile"] / batch["tactile"]  # [B, K, F, 7, 4]
+    ratio_fut = out["tactile_future"] / batch["tactile_future"]
+    g = ratio_hist[:, :1, :1, :1, :1]  # [B, 1, 1, 1, 1]: the first reading's factor
+    assert torch.allclose(ratio_hist, g.expand_as(ratio_hist), rtol=1e-5)
+    assert torch.allclose(ratio_fut, g.expand_as(ratio_fut), rtol=1e-5)
+    g = g.flatten()
+    assert g.min() >= math.exp(-a) - 1e-6 and g.max() <= math.exp(a) + 1e-6
+    assert g.max() - g.min() > a  # spread over the band, not one factor for the batch
+    assert set(foretac.scale_tactile({"tactile": batch["tactile"]}, a, gen(3))) == {"tactile"}
+
+
+def test_tactile_scale_aug_only_in_training():
+    """The augmentation changes the training loss (action and forecast) but never the evaluation path."""
+    model = make_model("foretac", "model.tactile_scale_aug=0.3", "model.image_shift=0")
+    batch = make_batch(model.cfg)
+    model.train()
+    with_aug = loss_with(model, batch, 0.9, seed=3)[1]
+    model.cfg.tactile_scale_aug = 0.0
+    without = loss_with(model, batch, 0.9, seed=3)[1]
+    assert with_aug["forecast_loss"] != pytest.approx(without["forecast_loss"], rel=1e-6)
+    assert with_aug["action_loss"] != pytest.approx(without["action_loss"], rel=1e-6)
+    model.eval()
+    model.cfg.tactile_scale_aug = 0.3
+    assert loss_with(model, batch, 0.9, seed=3)[1]["action_loss"] == pytest.approx(without["action_loss"], rel=1e-6)
 
 
 @pytest.mark.parametrize("stem", ["conv", "conv4", "patch"])
