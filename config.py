@@ -95,6 +95,11 @@ class ModelConfig:
     #   its future targets alike) multiplied by one factor exp(U(-a, a)), so a = 0.1 is about +-10 %; 0 turns
     #   it off. Both pads and every frame share the factor, so contact, imbalance and slip keep their pattern
     #   while the absolute squeeze becomes a poorer cue than the gripper command in the state
+    joint_noise: float = 0.0  # training augmentation with delta_actions: std (rad) of Gaussian noise added to
+    #   the six measured joints of each sample's state, its chunk then taken relative to the noisy joints, so
+    #   the absolute targets stay the teacher's and the policy learns to undo an offset of its own arm (0.01
+    #   rad is about 5 mm at the tool); 0 turns it off. Without it a chunk relative to the joints can be
+    #   fitted while ignoring them, and a policy that falls a few mm short never makes them up
     vit_layers: int = 2  # per-view ViT blocks
     vl_layers: int = 2  # blocks over [z_vis; z_lan+pro] (Eq. 1)
     vocab_size: int = 1024  # hashed word buckets; 0 is padding
@@ -176,6 +181,10 @@ class ModelConfig:
                            f"that is a multiple of {2 ** n}, got {self.patch_size}")
         if not 0 <= self.image_shift < self.image_size // 2:
             bad.append(f"image_shift {self.image_shift} must lie in [0, image_size/2)")
+        if not (math.isfinite(self.joint_noise) and 0.0 <= self.joint_noise <= 0.5):
+            bad.append(f"joint_noise {self.joint_noise} must lie in [0, 0.5] rad (0 turns it off)")
+        elif self.joint_noise > 0 and not self.delta_actions:
+            bad.append("joint_noise re-expresses each chunk relative to the noisy joints: it needs delta_actions=true")
         if not (math.isfinite(self.tactile_scale_aug) and 0.0 <= self.tactile_scale_aug <= 1.0):
             bad.append(f"tactile_scale_aug {self.tactile_scale_aug} must lie in [0, 1] (a log-scale half width: "
                        f"0.1 is about +-10 %; 0 turns it off)")

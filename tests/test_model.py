@@ -574,6 +574,8 @@ def test_every_integer_model_field_is_refused_just_outside_its_range(key):
     ("model.curriculum_switch=.nan", "curriculum_switch nan"),
     ("model.tactile_scale_aug=-0.1", "tactile_scale_aug -0.1 must lie in [0, 1]"),
     ("model.tactile_scale_aug=.nan", "tactile_scale_aug nan must lie"),
+    ("model.joint_noise=0.6", "joint_noise 0.6 must lie in [0, 0.5]"),
+    ("model.joint_noise=0.01", None),  # accepted: the smoke config has delta actions
     ("train.seed=-1", "seed -1 must lie in 0..4294967295"),
     ("train.batch_size=4097", "batch_size 4097 must lie in 1..4096"),
     ("train.weight_decay=.nan", "weight_decay nan must lie in [0, 1]"),
