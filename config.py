@@ -129,6 +129,9 @@ class ModelConfig:
     flow_samples: int = 1  # training only: (t, ε) draws per observation in the flow-matching loss, all on
     #   one prefix, so that the vision, fusion and forecaster passes are paid once for k action-expert
     #   passes (k draws average out more of the loss's t and ε noise); `act` has no flow and ignores it
+    expert_state: bool = False  # the action expert also reads the normalized state, through a zero-initialized
+    #   linear map added to every action token (π0 gives its action expert a state token); without it the
+    #   state reaches the actions only through the prefix, as one of its tokens (π0.5)
     expert_conditioning: Literal["time", "time+instruction"] = "time+instruction"  # what the expert's
     #   adaptive norms read: the flow time ("time", π0.5's, and what a checkpoint without the key gets), or
     #   also the instruction's mean word embedding (DiT's class label), so that every layer of the expert

@@ -245,14 +245,17 @@ def test_attention_matches_naive_reference():
     assert torch.allclose(attn(x, ctx=ctx, mask=mask), ref, atol=1e-5)
 
 
-@pytest.mark.parametrize("conditioning", ["time", "time+instruction"])
+@pytest.mark.parametrize("conditioning", ["time", "time+instruction", "time+state"])
 def test_cached_prefix_sampler_matches_naive_euler(conditioning):
-    """sample_actions reuses the prefix keys/values and precomputes every step's modulations; a loop
-    that recomputes everything must agree."""
-    model = make_model("foretac", f"model.expert_conditioning={conditioning}").eval()
-    if model.expert.task_in is not None:  # away from its zero start, so the instruction matters
-        with torch.no_grad():
-            model.expert.task_in.weight.normal_(0, 0.5, generator=gen(7))
+    """sample_actions reuses the prefix keys/values and precomputes every step's modulations (and the
+    state's embedding); a loop that recomputes everything must agree."""
+    extra = ["model.expert_conditioning=time", "model.expert_state=true"] if conditioning == "time+state" else \
+        [f"model.expert_conditioning={conditioning}"]
+    model = make_model("foretac", *extra).eval()
+    with torch.no_grad():  # away from their zero start, so the instruction and the state matter
+        for lin in (model.expert.task_in, model.expert.state_in):
+            if lin is not None:
+                lin.weight.normal_(0, 0.5, generator=gen(7))
     c = model.cfg
     batch = make_batch(c)
     fast = sample(model, batch, seed=3)
@@ -262,8 +265,31 @@ def test_cached_prefix_sampler_matches_naive_euler(conditioning):
             prefix, pmask, _ = model._prefix(batch)
             t = torch.full((3,), 1.0 - i / c.flow_steps)
             task = model._task(batch, prefix.device)  # None without the instruction conditioning
-            x = x - (1.0 / c.flow_steps) * model.expert(x, t, model.expert.prefix_kv(prefix), pmask, task=task)
+            state_emb = None if model.expert.state_in is None else model.expert.state_in(batch["state"].float())[:, None]
+            x = x - (1.0 / c.flow_steps) * model.expert(x, t, model.expert.prefix_kv(prefix), pmask, task=task,
+                                                        state_emb=state_emb)
     assert torch.allclose(fast, x, atol=1e-5)
+
+
+def test_expert_state_starts_as_the_plain_expert_and_then_reads_the_state():
+    """expert_state: zero-initialized, the model samples what the same weights without it sample; once its
+    layer is trained, a change of the state reaches the velocity through it, past the prefix."""
+    plain = make_model("foretac").eval()
+    direct = make_model("foretac", "model.expert_state=true").eval()
+    missing, unexpected = direct.load_state_dict(plain.state_dict(), strict=False)
+    assert sorted(missing) == ["expert.state_in.bias", "expert.state_in.weight"] and not unexpected
+    batch = make_batch(plain.cfg)
+    assert torch.allclose(sample(plain, batch, seed=3), sample(direct, batch, seed=3), atol=1e-6)
+    with torch.no_grad():
+        direct.expert.state_in.weight.normal_(0, 0.5, generator=gen(7))
+    prefix, pmask, _ = direct._prefix(batch)
+    kv, task = direct.expert.prefix_kv(prefix), direct._task(batch, prefix.device)
+    x, t = torch.randn((3, direct.cfg.horizon, direct.cfg.action_dim), generator=gen(4)), torch.full((3,), 0.5)
+    moved = batch["state"] + 0.3
+    with torch.no_grad():
+        v0 = direct.expert(x, t, kv, pmask, task=task, state_emb=direct.expert.state_embedding(batch["state"]))
+        v1 = direct.expert(x, t, kv, pmask, task=task, state_emb=direct.expert.state_embedding(moved))
+    assert not torch.allclose(v0, v1, atol=1e-4)  # the same prefix: the change came in directly
 
 
 def test_instruction_conditioned_expert_starts_as_time_only_and_reads_the_instruction():
