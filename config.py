@@ -91,15 +91,6 @@ class ModelConfig:
     #   stays a small part of a training step on a CPU
     image_shift: int = 2  # training augmentation: each view is translated by up to ± this many pixels
     #   (replicate padding, as in DrQ / Diffusion Policy's random crop); 0 turns it off
-    tactile_scale_aug: float = 0.0  # training augmentation: each sample's tactile readings (its history and
-    #   its future targets alike) multiplied by one factor exp(U(-a, a)), so a = 0.1 is about +-10 %; 0 turns
-    #   it off. Both pads and every frame share the factor, so contact, imbalance and slip keep their pattern
-    #   while the absolute squeeze becomes a poorer cue than the gripper command in the state
-    joint_noise: float = 0.0  # training augmentation with delta_actions: std (rad) of Gaussian noise added to
-    #   the six measured joints of each sample's state, its chunk then taken relative to the noisy joints, so
-    #   the absolute targets stay the teacher's and the policy learns to undo an offset of its own arm (0.01
-    #   rad is about 5 mm at the tool); 0 turns it off. Without it a chunk relative to the joints can be
-    #   fitted while ignoring them, and a policy that falls a few mm short never makes them up
     vit_layers: int = 2  # per-view ViT blocks
     vl_layers: int = 2  # blocks over [z_vis; z_lan+pro] (Eq. 1)
     vocab_size: int = 1024  # hashed word buckets; 0 is padding
@@ -129,9 +120,6 @@ class ModelConfig:
     flow_samples: int = 1  # training only: (t, ε) draws per observation in the flow-matching loss, all on
     #   one prefix, so that the vision, fusion and forecaster passes are paid once for k action-expert
     #   passes (k draws average out more of the loss's t and ε noise); `act` has no flow and ignores it
-    expert_state: bool = False  # the action expert also reads the normalized state, through a zero-initialized
-    #   linear map added to every action token (π0 gives its action expert a state token); without it the
-    #   state reaches the actions only through the prefix, as one of its tokens (π0.5)
     expert_conditioning: Literal["time", "time+instruction"] = "time+instruction"  # what the expert's
     #   adaptive norms read: the flow time ("time", π0.5's, and what a checkpoint without the key gets), or
     #   also the instruction's mean word embedding (DiT's class label), so that every layer of the expert
@@ -184,13 +172,6 @@ class ModelConfig:
                            f"that is a multiple of {2 ** n}, got {self.patch_size}")
         if not 0 <= self.image_shift < self.image_size // 2:
             bad.append(f"image_shift {self.image_shift} must lie in [0, image_size/2)")
-        if not (math.isfinite(self.joint_noise) and 0.0 <= self.joint_noise <= 0.5):
-            bad.append(f"joint_noise {self.joint_noise} must lie in [0, 0.5] rad (0 turns it off)")
-        elif self.joint_noise > 0 and not self.delta_actions:
-            bad.append("joint_noise re-expresses each chunk relative to the noisy joints: it needs delta_actions=true")
-        if not (math.isfinite(self.tactile_scale_aug) and 0.0 <= self.tactile_scale_aug <= 1.0):
-            bad.append(f"tactile_scale_aug {self.tactile_scale_aug} must lie in [0, 1] (a log-scale half width: "
-                       f"0.1 is about +-10 %; 0 turns it off)")
         if self.width % self.n_heads or self.expert_width % self.n_heads:
             bad.append(f"width {self.width} and expert_width {self.expert_width} must be multiples of n_heads {self.n_heads}")
         if not 0.0 <= self.curriculum_switch <= 1.0:

@@ -744,24 +744,18 @@ class EpisodeDataset:
 
     def __init__(self, files: Sequence[str | os.PathLike], normalizer: Normalizer, horizon: int = 20,
                  history: int = 10, offsets: Sequence[int] = (5, 10, 15, 20), cache_dir: str | os.PathLike | None = None,
-                 delta_dims: int = 0, action_frame: str = "joint", gripper_ref: int = JOINTS,
-                 joint_noise: float = 0.0):
+                 delta_dims: int = 0, action_frame: str = "joint", gripper_ref: int = JOINTS):
         """`delta_dims` > 0: the first `delta_dims` action dims of every chunk are made relative to the
         state at t (openpi's delta actions for joints, `to_delta`) before normalization; with
         `action_frame` "tcp" the joints become the TCP pose relative to the TCP at t (`to_tcp_delta`); a
         relative gripper (`delta_dims` > JOINTS) is taken relative to state dim `gripper_ref`.
-        `normalizer` must then hold statistics of such chunks (`delta_chunk_stats`). `joint_noise` > 0
-        (rad, with `delta_dims`): `get_batch(..., noise_seed=n)` adds N(0, joint_noise²) to the six joints of
-        each sample's state and takes its chunk relative to those noisy joints (`ModelConfig.joint_noise`)."""
+        `normalizer` must then hold statistics of such chunks (`delta_chunk_stats`)."""
         self._fd, self._fd_pid = None, None  # image cache file, opened lazily by each process
         if action_frame not in ("joint", "tcp"):
             raise ValueError(f"action_frame {action_frame!r} must be 'joint' or 'tcp'")
         if action_frame == "tcp" and not delta_dims:
             raise ValueError("action_frame 'tcp' predicts poses relative to the TCP at t: it needs delta_dims > 0")
         self.delta_dims, self.action_frame, self.gripper_ref = int(delta_dims), action_frame, int(gripper_ref)
-        if joint_noise and not delta_dims:
-            raise ValueError("joint_noise re-expresses chunks relative to the noisy joints: it needs delta_dims > 0")
-        self.joint_noise = float(joint_noise)
         files = [Path(f) for f in files]
         if not files:
             raise UserError("the dataset has no episode files; collect demonstrations first.")
@@ -821,10 +815,8 @@ class EpisodeDataset:
                 raise UserError(f"the dataset cache '{self.cache}' is truncated; delete it and rerun.")
         return out
 
-    def get_batch(self, indices: Sequence[int] | np.ndarray, noise_seed: int | None = None) -> dict:
-        """Batch of items `indices` [B]: one fancy index per array (see the class docstring for the keys).
-        With `noise_seed` and `joint_noise` > 0, the states' joints are noisy and the chunks relative to them
-        (training only; the noise is drawn from `noise_seed`, so a resumed run draws it again)."""
+    def get_batch(self, indices: Sequence[int] | np.ndarray) -> dict:
+        """Batch of items `indices` [B]: one fancy index per array (see the class docstring for the keys)."""
         import torch
 
         rows = np.asarray(indices, dtype=np.int64).reshape(-1)  # [B]
@@ -833,21 +825,14 @@ class EpisodeDataset:
         ep, t = self.locate(rows)
         start = self.starts[ep][:, None]  # [B, 1]
         hist, future, act, mask = window_indices(self.lengths[ep], t, self.history, self.offsets, self.horizon)
-        if noise_seed is not None and self.joint_noise > 0:
-            raw = self._raw_state[rows].copy()  # [B, S]
-            raw[:, :JOINTS] += np.random.default_rng(noise_seed).normal(0.0, self.joint_noise, (len(rows), JOINTS))
-            state = self.normalizer.normalize_state(raw).astype(np.float32)  # [B, S]
-        else:
-            raw = self._raw_state[rows] if self.delta_dims else None
-            state = self.state[rows]
         return {
             "images": torch.from_numpy(self._images(rows)),  # [B, V, C, Hi, Wi] uint8
             "instruction": [self.instructions[e] for e in ep.tolist()],
             "task": [self.tasks[e] for e in ep.tolist()],
-            "state": torch.from_numpy(state),  # [B, S]
+            "state": torch.from_numpy(self.state[rows]),  # [B, S]
             "tactile": torch.from_numpy(self.tactile[start + hist]),  # [B, K, F, 7, 4]
             "tactile_future": torch.from_numpy(self.tactile[start + future]),  # [B, O, F, 7, 4]
-            "actions": torch.from_numpy(self._chunk(start + act, raw)),  # [B, H, A]
+            "actions": torch.from_numpy(self._chunk(start + act, rows)),  # [B, H, A]
             "actions_mask": torch.from_numpy(mask),  # [B, H] bool
         }
 
@@ -867,16 +852,15 @@ class EpisodeDataset:
             "state": torch.from_numpy(self.state[i].copy()),  # [S]
             "tactile": torch.from_numpy(self.tactile[s + hist]),  # [K, F, 7, 4]
             "tactile_future": torch.from_numpy(self.tactile[s + future]),  # [O, F, 7, 4]
-            "actions": torch.from_numpy(self._chunk((s + act)[None], self._raw_state[[i]] if self.delta_dims else None)[0]),  # [H, A]
+            "actions": torch.from_numpy(self._chunk((s + act)[None], np.array([i]))[0]),  # [H, A]
             "actions_mask": torch.from_numpy(mask),  # [H]
         }
 
-    def _chunk(self, act_rows: np.ndarray, raw_state: np.ndarray | None) -> np.ndarray:
-        """Normalized action chunks [B, H, A] for global action rows [B, H] of samples whose raw states are
-        `raw_state` [B, S] (the reference of delta actions; unused without them)."""
+    def _chunk(self, act_rows: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """Normalized action chunks [B, H, A] for global action rows [B, H] of samples at rows [B]."""
         if not self.delta_dims:
             return self.actions[act_rows]
-        a = chunk_to_model(self._raw_actions[act_rows], raw_state, self.delta_dims,
+        a = chunk_to_model(self._raw_actions[act_rows], self._raw_state[rows], self.delta_dims,
                            self.action_frame, self.gripper_ref)  # [B, H, A]
         return self.normalizer.normalize_actions(a).astype(np.float32)
 

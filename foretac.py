@@ -239,21 +239,6 @@ def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | No
     return out.permute(0, 3, 1, 2).reshape(B, V, C, Hi, Wi)
 
 
-def scale_tactile(batch: dict, half_width: float, generator: torch.Generator | None = None) -> dict:
-    """Each sample's tactile readings times one factor exp(U(−a, a)), a = `half_width`: the history
-    tactile [B, K, F, 7, 4] and, where the batch has them, the future targets tactile_future [B, O, F, 7, 4].
-
-    -> {"tactile": float [B, K, F, 7, 4], "tactile_future": float [B, O, F, 7, 4]} (the keys present).
-    Training-only augmentation (`ModelConfig.tactile_scale_aug`): every frame and both pads of a sample
-    share its factor, so ratios (imbalance, slip, where on the pad) are kept and only the absolute level
-    is blurred, and ΔT̂'s target scales with its input."""
-    tac = batch["tactile"]
-    B = tac.shape[0]
-    u = torch.rand(B, device=tac.device, generator=generator)  # [B]
-    gain = torch.exp((2 * u - 1) * half_width).view(B, 1, 1, 1, 1)  # [B, 1, 1, 1, 1]
-    return {k: batch[k].float() * gain for k in ("tactile", "tactile_future") if k in batch}
-
-
 def _tile(x: torch.Tensor, k: int) -> torch.Tensor:
     """[B, ...] -> [k·B, ...], the batch repeated k times in order (row j·B + b is sample b)."""
     return x.repeat(k, *([1] * (x.dim() - 1)))
@@ -484,12 +469,6 @@ class ActionExpert(nn.Module):
         self.blocks = nn.ModuleList(ExpertBlock(cfg) for _ in range(cfg.expert_layers))
         self.norm = nn.RMSNorm(E)
         self.action_out = nn.Linear(E, cfg.action_dim)
-        # expert_state: the normalized state also enters here, linearly into every action token (π0 feeds its
-        # action expert a state token); zero-initialized, so the expert starts as one without it
-        self.state_in = nn.Linear(cfg.state_dim, E) if cfg.expert_state else None
-        if self.state_in is not None:
-            nn.init.zeros_(self.state_in.weight)
-            nn.init.zeros_(self.state_in.bias)
 
     @staticmethod
     def new_task_in(cfg: ModelConfig) -> nn.Linear:
@@ -520,20 +499,12 @@ class ActionExpert(nn.Module):
             cond = cond + self.task_in(task)  # [N, E]
         return [blk.mod(F.silu(cond))[:, None] for blk in self.blocks]  # expert_layers × [N, 1, 9E]
 
-    def state_embedding(self, state: torch.Tensor) -> torch.Tensor | None:
-        """Normalized state [B, S] -> what `forward` adds to every action token [B, 1, E]; None without
-        `expert_state`."""
-        return None if self.state_in is None else self.state_in(state.float())[:, None]
-
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, kv: list, prefix_mask: torch.Tensor,
-                mods: list[torch.Tensor] | None = None, task: torch.Tensor | None = None,
-                state_emb: torch.Tensor | None = None) -> torch.Tensor:
+                mods: list[torch.Tensor] | None = None, task: torch.Tensor | None = None) -> torch.Tensor:
         """x_t [B, H, A], t [B], task [B, D] or None -> velocity [B, H, A]; `mods` = `modulations(t, task)`
-        when precomputed; `state_emb` [B, 1, E] = `state_embedding(state)` with `expert_state`."""
+        when precomputed."""
         mods = self.modulations(t, task) if mods is None else mods
         x = self.action_in(x_t) + self.pos  # [B, H, E]
-        if state_emb is not None:
-            x = x + state_emb  # [B, H, E]
         for blk, blk_kv, mod in zip(self.blocks, kv, mods):
             x = blk(x, mod, blk_kv, prefix_mask)
         return self.action_out(self.norm(x))  # [B, H, A]
@@ -709,19 +680,15 @@ class ForeTacVLA(PolicyModule):
         noise = torch.randn((k * B, H, A), device=actions.device, generator=generator)  # ε [N, H, A]
         if self.training and c.image_shift > 0:  # augmentation, drawn after the flow-matching noise
             batch = {**batch, "images": random_shift(batch["images"], c.image_shift, generator)}
-        if self.training and c.tactile_scale_aug > 0 and "tactile" in batch:  # drawn after the shift
-            batch = {**batch, **scale_tactile(batch, c.tactile_scale_aug, generator)}
         prefix, prefix_mask, delta = self._prefix(batch, batch["tactile_future"] if use_gt else None)
         task = self._task(batch, prefix.device)  # [B, D] or None
         kv = self.expert.prefix_kv(prefix)  # expert_layers × 2 × [B, heads, L, E/heads]
-        state_emb = self.expert.state_embedding(batch["state"])  # [B, 1, E] or None
         if k > 1:  # one prefix, k draws: tile along the batch
             actions, mask, prefix_mask = _tile(actions, k), _tile(mask, k), _tile(prefix_mask, k)  # [N, ...]
             kv = [(_tile(kk, k), _tile(vv, k)) for kk, vv in kv]
             task = None if task is None else _tile(task, k)
-            state_emb = None if state_emb is None else _tile(state_emb, k)
         x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions  # [N, H, A]
-        v = self.expert(x_t, t, kv, prefix_mask, task=task, state_emb=state_emb)  # [N, H, A]
+        v = self.expert(x_t, t, kv, prefix_mask, task=task)  # [N, H, A]
         err = (v - (noise - actions)).pow(2).mean(-1)  # [N, H]
         w = mask.float()
         action_loss = (err * w).sum() / w.sum().clamp(min=1.0)
@@ -760,11 +727,10 @@ class ForeTacVLA(PolicyModule):
         n = 1 if task is None else B  # rows per step: the time alone, or one per sample (step-major)
         mods = self.expert.modulations(times.repeat_interleave(n), None if task is None else
                                        _tile(task, c.flow_steps))  # expert_layers × [flow_steps·n, 1, 9E]
-        state_emb = self.expert.state_embedding(obs["state"])  # [B, 1, E] or None, once per query
         for i in range(c.flow_steps):
             t = times[i].expand(B)  # [B]
             step = [m[i * n:(i + 1) * n] for m in mods]  # expert_layers × [n, 1, 9E]
-            x = x - dt * self.expert(x, t, kv, prefix_mask, step, state_emb=state_emb)  # x_{t-dt} = x_t - dt·v
+            x = x - dt * self.expert(x, t, kv, prefix_mask, step)  # x_{t-dt} = x_t - dt·v
         future = None if delta is None else obs["tactile"][:, -1:].float() + delta  # Eq. (7)
         return x, future  # [B, H, A], [B, O, F, 7, 4]
 

@@ -51,8 +51,7 @@ def make_dataset(files: Sequence[str | os.PathLike], model_cfg: ModelConfig, nor
                       if delta_dims else data.Normalizer.from_episodes(files))
     return data.EpisodeDataset(files, normalizer, model_cfg.horizon, model_cfg.tactile_history,
                                model_cfg.forecast_offsets, cache_dir=cache_dir, delta_dims=delta_dims,
-                               action_frame=frame, gripper_ref=model_cfg.gripper_ref,
-                               joint_noise=model_cfg.joint_noise)
+                               action_frame=frame, gripper_ref=model_cfg.gripper_ref)
 
 
 def only_tasks(meta: dict, tasks: Sequence[str]) -> dict:
@@ -399,7 +398,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool =
                 group["lr"] = lr_at(step, tc)
             gen.manual_seed(step_seed(tc.seed, dist.rank, step))
             t0 = time.perf_counter()
-            batch = to_device(train_ds.get_batch(next(batches), noise_seed=step_seed(tc.seed, dist.rank, step)), device)
+            batch = to_device(train_ds.get_batch(next(batches)), device)
             t_data = time.perf_counter() - t0
             with autocast(device, precision):
                 loss, metrics = ddp(batch, frac, gen)  # == model.loss(...); through DDP when distributed

@@ -596,39 +596,6 @@ def test_delta_actions_in_the_dataset_and_their_statistics(collected):
                                        atol=1e-6)
 
 
-def test_joint_noise_moves_the_state_and_keeps_the_absolute_targets(collected):
-    """joint_noise: with a noise_seed the six joints of the state get N(0, σ²) noise and the chunk is taken
-    relative to the noisy joints, so noisy state + chunk are the teacher's own joint targets (against a
-    plain loop); the seed fixes the draw; without a seed (validation) the batch is the clean one."""
-    files = data.metadata_files(data.read_metadata(collected))
-    norm = data.delta_chunk_stats(files, 6, data.JOINTS)
-    kw = dict(horizon=6, history=3, offsets=(1, 3), delta_dims=data.JOINTS)
-    clean_ds, ds = data.EpisodeDataset(files, norm, **kw), data.EpisodeDataset(files, norm, joint_noise=0.02, **kw)
-    idx = np.random.default_rng(1).integers(0, len(ds), size=16)
-    clean, noisy = clean_ds.get_batch(idx), ds.get_batch(idx, noise_seed=7)
-    for k in clean:
-        if isinstance(clean[k], torch.Tensor):
-            assert torch.equal(ds.get_batch(idx)[k], clean[k]), k  # no seed: no noise
-    assert torch.equal(noisy["images"], clean["images"]) and torch.equal(noisy["tactile"], clean["tactile"])
-    eps = [data.load_episode(f) for f in files]
-    rows = [(e, t) for e, ep in enumerate(eps) for t in range(len(ep["state"]))]
-    draw = np.random.default_rng(7).normal(0.0, 0.02, (len(idx), 6))  # [B, 6]
-    for b, i in enumerate(idx):
-        e, t = rows[i]
-        state = eps[e]["state"][t].astype(np.float64)
-        state[:6] += draw[b]
-        np.testing.assert_allclose(noisy["state"][b].numpy(), norm.normalize_state(state), atol=1e-5)
-        for k in range(6):
-            a = eps[e]["actions"][min(t + k, len(eps[e]["state"]) - 1)].astype(np.float64)
-            a[:6] -= state[:6]  # relative to the noisy joints: noisy state + chunk = the teacher's target
-            np.testing.assert_allclose(noisy["actions"][b, k].numpy(), norm.normalize_actions(a), atol=1e-5)
-    assert not np.allclose(noisy["actions"].numpy(), clean["actions"].numpy(), atol=1e-3)
-    assert torch.equal(ds.get_batch(idx, noise_seed=7)["state"], noisy["state"])
-    assert not torch.equal(ds.get_batch(idx, noise_seed=8)["state"], noisy["state"])
-    with pytest.raises(ValueError, match="needs delta_dims"):
-        data.EpisodeDataset(files, norm, horizon=6, history=3, offsets=(1, 3), joint_noise=0.02)
-
-
 def test_per_step_chunk_statistics_against_one_fit_per_chunk_step(collected):
     """per_step=True: action statistics [H, A], row k those of the k-th delta action of every chunk."""
     files = data.metadata_files(data.read_metadata(collected))

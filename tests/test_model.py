@@ -245,17 +245,14 @@ def test_attention_matches_naive_reference():
     assert torch.allclose(attn(x, ctx=ctx, mask=mask), ref, atol=1e-5)
 
 
-@pytest.mark.parametrize("conditioning", ["time", "time+instruction", "time+state"])
+@pytest.mark.parametrize("conditioning", ["time", "time+instruction"])
 def test_cached_prefix_sampler_matches_naive_euler(conditioning):
-    """sample_actions reuses the prefix keys/values and precomputes every step's modulations (and the
-    state's embedding); a loop that recomputes everything must agree."""
-    extra = ["model.expert_conditioning=time", "model.expert_state=true"] if conditioning == "time+state" else \
-        [f"model.expert_conditioning={conditioning}"]
-    model = make_model("foretac", *extra).eval()
-    with torch.no_grad():  # away from their zero start, so the instruction and the state matter
-        for lin in (model.expert.task_in, model.expert.state_in):
-            if lin is not None:
-                lin.weight.normal_(0, 0.5, generator=gen(7))
+    """sample_actions reuses the prefix keys/values and precomputes every step's modulations; a loop
+    that recomputes everything must agree."""
+    model = make_model("foretac", f"model.expert_conditioning={conditioning}").eval()
+    if model.expert.task_in is not None:  # away from its zero start, so the instruction matters
+        with torch.no_grad():
+            model.expert.task_in.weight.normal_(0, 0.5, generator=gen(7))
     c = model.cfg
     batch = make_batch(c)
     fast = sample(model, batch, seed=3)
@@ -265,31 +262,8 @@ def test_cached_prefix_sampler_matches_naive_euler(conditioning):
             prefix, pmask, _ = model._prefix(batch)
             t = torch.full((3,), 1.0 - i / c.flow_steps)
             task = model._task(batch, prefix.device)  # None without the instruction conditioning
-            state_emb = None if model.expert.state_in is None else model.expert.state_in(batch["state"].float())[:, None]
-            x = x - (1.0 / c.flow_steps) * model.expert(x, t, model.expert.prefix_kv(prefix), pmask, task=task,
-                                                        state_emb=state_emb)
+            x = x - (1.0 / c.flow_steps) * model.expert(x, t, model.expert.prefix_kv(prefix), pmask, task=task)
     assert torch.allclose(fast, x, atol=1e-5)
-
-
-def test_expert_state_starts_as_the_plain_expert_and_then_reads_the_state():
-    """expert_state: zero-initialized, the model samples what the same weights without it sample; once its
-    layer is trained, a change of the state reaches the velocity through it, past the prefix."""
-    plain = make_model("foretac").eval()
-    direct = make_model("foretac", "model.expert_state=true").eval()
-    missing, unexpected = direct.load_state_dict(plain.state_dict(), strict=False)
-    assert sorted(missing) == ["expert.state_in.bias", "expert.state_in.weight"] and not unexpected
-    batch = make_batch(plain.cfg)
-    assert torch.allclose(sample(plain, batch, seed=3), sample(direct, batch, seed=3), atol=1e-6)
-    with torch.no_grad():
-        direct.expert.state_in.weight.normal_(0, 0.5, generator=gen(7))
-    prefix, pmask, _ = direct._prefix(batch)
-    kv, task = direct.expert.prefix_kv(prefix), direct._task(batch, prefix.device)
-    x, t = torch.randn((3, direct.cfg.horizon, direct.cfg.action_dim), generator=gen(4)), torch.full((3,), 0.5)
-    moved = batch["state"] + 0.3
-    with torch.no_grad():
-        v0 = direct.expert(x, t, kv, pmask, task=task, state_emb=direct.expert.state_embedding(batch["state"]))
-        v1 = direct.expert(x, t, kv, pmask, task=task, state_emb=direct.expert.state_embedding(moved))
-    assert not torch.allclose(v0, v1, atol=1e-4)  # the same prefix: the change came in directly
 
 
 def test_instruction_conditioned_expert_starts_as_time_only_and_reads_the_instruction():
@@ -598,10 +572,6 @@ def test_every_integer_model_field_is_refused_just_outside_its_range(key):
     ("model.stem_channels=[8, 2000]", "stem_channels [8, 2000] must be"),
     ("model.vision_stem=patch", None),  # accepted: 32/16 = 2x2 tokens
     ("model.curriculum_switch=.nan", "curriculum_switch nan"),
-    ("model.tactile_scale_aug=-0.1", "tactile_scale_aug -0.1 must lie in [0, 1]"),
-    ("model.tactile_scale_aug=.nan", "tactile_scale_aug nan must lie"),
-    ("model.joint_noise=0.6", "joint_noise 0.6 must lie in [0, 0.5]"),
-    ("model.joint_noise=0.01", None),  # accepted: the smoke config has delta actions
     ("train.seed=-1", "seed -1 must lie in 0..4294967295"),
     ("train.batch_size=4097", "batch_size 4097 must lie in 1..4096"),
     ("train.weight_decay=.nan", "weight_decay nan must lie in [0, 1]"),
@@ -696,38 +666,6 @@ def test_image_shift_only_in_training():
     assert loss_with(model, batch, 0.5, seed=3)[1]["action_loss"] == pytest.approx(without, rel=1e-6)
     model.cfg.image_shift = 3
     assert loss_with(model, batch, 0.5, seed=3)[1]["action_loss"] == pytest.approx(without, rel=1e-6)
-
-
-def test_scale_tactile_multiplies_each_sample_by_one_factor_within_the_band():
-    """History and future of a sample share one factor in [e^-a, e^a]; samples get different factors."""
-    B, a = 64, 0.1
-    batch = {"tactile": torch.rand(B, 10, 2, 7, 4, generator=gen(1)) + 0.1,
-             "tactile_future": torch.rand(B, 4, 2, 7, 4, generator=gen(2)) + 0.1}
-    out = foretac.scale_tactile(batch, a, gen(3))
-    ratio_hist = out["tactile"] / batch["tactile"]  # [B, K, F, 7, 4]
-    ratio_fut = out["tactile_future"] / batch["tactile_future"]
-    g = ratio_hist[:, :1, :1, :1, :1]  # [B, 1, 1, 1, 1]: the first reading's factor
-    assert torch.allclose(ratio_hist, g.expand_as(ratio_hist), rtol=1e-5)
-    assert torch.allclose(ratio_fut, g.expand_as(ratio_fut), rtol=1e-5)
-    g = g.flatten()
-    assert g.min() >= math.exp(-a) - 1e-6 and g.max() <= math.exp(a) + 1e-6
-    assert g.max() - g.min() > a  # spread over the band, not one factor for the batch
-    assert set(foretac.scale_tactile({"tactile": batch["tactile"]}, a, gen(3))) == {"tactile"}
-
-
-def test_tactile_scale_aug_only_in_training():
-    """The augmentation changes the training loss (action and forecast) but never the evaluation path."""
-    model = make_model("foretac", "model.tactile_scale_aug=0.3", "model.image_shift=0")
-    batch = make_batch(model.cfg)
-    model.train()
-    with_aug = loss_with(model, batch, 0.9, seed=3)[1]
-    model.cfg.tactile_scale_aug = 0.0
-    without = loss_with(model, batch, 0.9, seed=3)[1]
-    assert with_aug["forecast_loss"] != pytest.approx(without["forecast_loss"], rel=1e-6)
-    assert with_aug["action_loss"] != pytest.approx(without["action_loss"], rel=1e-6)
-    model.eval()
-    model.cfg.tactile_scale_aug = 0.3
-    assert loss_with(model, batch, 0.9, seed=3)[1]["action_loss"] == pytest.approx(without["action_loss"], rel=1e-6)
 
 
 @pytest.mark.parametrize("stem", ["conv", "conv4", "patch"])
