@@ -179,9 +179,9 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
                                    "success table and where files went.")
     p.add_argument("--out", default="runs/demo", help="folder for data, checkpoints and results")
     p.add_argument("--from-scratch", action="store_true",
-                   help="collect, train and evaluate (about 10 minutes) instead of evaluating the shipped checkpoint")
+                   help="collect, train and evaluate (8 minutes on a 2-core CPU with native bf16, about 19 without) instead of evaluating the shipped checkpoint")
     p.add_argument("--steps", type=int, default=None,
-                   help="with --from-scratch: training steps (default: 3000; results/ compares 6000, which takes twice as long)")
+                   help="with --from-scratch: training steps at the demo's batch of 16 (default: 6000)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.set_defaults(func=cmd_demo)
 

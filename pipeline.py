@@ -41,7 +41,10 @@ DEMO = {  # a setting small enough for a few CPU minutes that still runs every s
     "perturbed": 10,
     "perturb": 0.25,
     "expert": "tactile",  # the teacher: decides only from what the policy observes (collect.py)
-    "steps": 3000,  # optimizer steps at batch 32 with the default model
+    # 6,000 optimizer steps at batch 16: the samples of 3,000 at the default 32 in twice the updates, for 1.24x
+    # the training time (bf16): 47.9 % against 36.7 % over 240 evaluation episodes on training seeds 0-2,
+    # as much as 6,000 steps at batch 32 (45.8 %) in 0.65x their time (results/README.md, 2026-12-24 (later))
+    "steps": 6000,
     "trials": 10,  # evaluation rollouts per task
     "variant": "foretac",
     # Objects and start poses at their nominal places (the hidden variables still change every episode):
@@ -51,7 +54,7 @@ DEMO = {  # a setting small enough for a few CPU minutes that still runs every s
     "sim": {"pose_scale": 0.0, "grip_spring_scale": 0.004, "grip_command_state": True},
     # the 8-dim state that the command adds; bf16 autocast where the CPU multiplies bf16 natively (1.29x
     # faster on a 2-core AMD EPYC with AVX512-BF16), fp32 elsewhere (bf16 was 9x slower on an AVX2-only one)
-    "overrides": ("model.state_dim=8", "train.precision=auto"),
+    "overrides": ("model.state_dim=8", "train.precision=auto", "train.batch_size=16"),
     "workers": None,  # evaluation episodes at a time (None: evaluate.auto_workers, 2 on a 2-core CPU)
 }
 

@@ -919,6 +919,7 @@ def test_demo_runs_every_stage_with_its_sim_settings(tmp_path, monkeypatch):
     assert ck["config"]["model"]["state_dim"] == 8 and ck["config"]["train"]["precision"] == "auto"
     assert ck["extra"]["precision"] == "bf16"
     assert ck["config"]["model"]["width"] == 32
+    assert ck["config"]["train"]["batch_size"] == 4  # the caller's override wins over the demo's batch of 16
     assert [(Path(m["folder"]).name, m["episodes"]) for m in meta["settings"]["merged"]] == [("demos", 1), ("perturbed", 1)]
     assert json.loads((tmp_path / "perturbed" / "meta.json").read_text())["settings"]["perturb"]["share"] == 0.25
     assert "perturb" not in json.loads((tmp_path / "demos" / "meta.json").read_text())["settings"]
