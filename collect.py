@@ -150,20 +150,21 @@ class PerturbedBursts(_BurstTiming):
 
     def reset(self, seed: int) -> None:
         self.rng = np.random.default_rng([seed, 3])
-        self.offset, self.free_offset, self.grip_offset = np.zeros(3), np.zeros(3), 0.0
+        self.offset, self.free_offset, self.grip_offset = np.zeros(3), np.zeros(3), 0.0  # [3] m, [3] m, command
 
     def begin(self) -> None:
         d = self.rng.normal(size=3)
         d[2] *= 0.25  # mostly sideways, so that a burst seldom drives a held object into the surface below it
         self.offset = d * self.rng.uniform(*self.tcp_mm) * 1e-3 / np.linalg.norm(d)  # [3] m
         self.grip_offset = float(self.rng.choice((-1.0, 1.0)) * self.rng.uniform(*self.grip_mm) * 1e-3 * self.grip_per_m)
-        if self.free_mm is not None:  # drawn last: without free_mm the draws above are those of older folders
-            self.free_offset = d * self.rng.uniform(*self.free_mm) * 1e-3 / np.linalg.norm(d)  # [3] m
+        # drawn last, so that without free_mm the draws above are those of older folders
+        self.free_offset = (self.offset if self.free_mm is None else
+                            d * self.rng.uniform(*self.free_mm) * 1e-3 / np.linalg.norm(d))  # [3] m
 
     def drive(self, obs: dict, action: np.ndarray, free: bool = False) -> np.ndarray:
         q = np.asarray(action[:6], dtype=float)  # [6] the teacher's joint targets
         p, R = tcp_pose(q)  # [3], [3, 3]
-        offset = self.free_offset if free and self.free_mm is not None else self.offset  # [3] m
+        offset = self.free_offset if free else self.offset  # [3] m
         return np.append(ur_ik(p + offset, R, q), action[6] + self.grip_offset).astype(np.float32)  # [A]
 
     def follow(self, obs: dict) -> None:
