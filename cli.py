@@ -559,4 +559,13 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        # Under torchrun, a rank's interpreter teardown can abort in torch's C++ runtime after the work is done
+        # and written ("terminate called without an active exception", no Python frame left): 4 of 15 two-rank
+        # smoke trainings on a 2-core host, 1 of 20 with a barrier before leaving the process group, 0 of 40
+        # with this exit. Every file is closed by now, so leave without the static destructors.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code or 0)
+    sys.exit(code)

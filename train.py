@@ -241,7 +241,10 @@ class _Dist:
             raise RuntimeError(f"DDP ranks hold different weights after training ({lo.item()} vs {hi.item()})")
 
     def close(self) -> None:
+        """Leave the process group together, so that no rank tears gloo down while its peer still uses it
+        (see also cli.py's exit under torchrun)."""
         if self.enabled and torch.distributed.is_initialized():
+            torch.distributed.barrier()
             torch.distributed.destroy_process_group()
 
 
