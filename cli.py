@@ -179,9 +179,9 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
                                    "success table and where files went.")
     p.add_argument("--out", default="runs/demo", help="folder for data, checkpoints and results")
     p.add_argument("--from-scratch", action="store_true",
-                   help="collect, train and evaluate (7.5 minutes measured on a 2-core CPU with native bf16; about 19 estimated without) instead of evaluating the shipped checkpoint")
+                   help="collect, train, collect again with that policy driving, train again and evaluate (13.5 minutes measured on a 2-core CPU with native bf16; about 33 estimated without) instead of evaluating the shipped checkpoint")
     p.add_argument("--steps", type=int, default=None,
-                   help="with --from-scratch: training steps at the demo's batch of 16 (default: 6000)")
+                   help="with --from-scratch: steps of each of the demo's two trainings, at batch 16 (default: 6000)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.set_defaults(func=cmd_demo)
 

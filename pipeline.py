@@ -2,7 +2,8 @@
 `speed` run (the paper's evaluation, `cli.py bench`, is bench.py).
 
 - `demo_checkpoint(...)`: evaluate the shipped checkpoint and record GIFs (`cli.py demo`).
-- `demo(...)`: collect -> train -> eval on the small built-in setting `DEMO`; every stage resumes
+- `demo(...)`: collect -> train -> collect with that policy driving -> train -> eval on the small
+  built-in setting `DEMO`; every stage resumes
   (`cli.py demo --from-scratch`, and `demo` when no checkpoint is shipped).
 - `speed(...)`: training throughput with and without the data pipeline, `sample_actions` latency,
   simulator steps/s and peak memory.
@@ -45,6 +46,13 @@ DEMO = {  # a setting small enough for a few CPU minutes that still runs every s
     # the training time (bf16): 47.9 % against 36.7 % over 240 evaluation episodes on training seeds 0-2,
     # as much as 6,000 steps at batch 32 (45.8 %) in 0.65x their time (results/README.md, 2026-12-24 (later))
     "steps": 6000,
+    # DAgger's round (Ross et al. 2011): the policy trained on the above drives bursts over a quarter of the
+    # steps of this many more episodes a task while the teacher labels every step (`collect --policy`); a
+    # second policy is then trained from scratch on all 30 a task and evaluated (0: no round). Its own
+    # mistakes mended: 56.2 % against 47.9 % over 240 evaluation episodes on training seeds 0-2, pegs 18/60
+    # against 6/60, chips 36/60 against 15/60, for a second training (results/README.md, 2026-12-24 (night))
+    "onpolicy": 10,
+    "onpolicy_share": 0.25,
     "trials": 10,  # evaluation rollouts per task
     "variant": "foretac",
     # Objects and start poses at their nominal places (the hidden variables still change every episode):
@@ -57,6 +65,10 @@ DEMO = {  # a setting small enough for a few CPU minutes that still runs every s
     "overrides": ("model.state_dim=8", "train.precision=auto", "train.batch_size=16"),
     "workers": None,  # evaluation episodes at a time (None: evaluate.auto_workers, 2 on a 2-core CPU)
 }
+
+
+ONPOLICY_ATTEMPTS = 10  # attempts per on-policy episode (collect's max_attempts_factor): a burst the teacher
+#   cannot mend costs the attempt, not the demo (as bench.onpolicy_round)
 
 
 SHIPPED = Path(__file__).resolve().with_name("checkpoints") / "foretac.pt"  # `cli.py demo` starts from it
@@ -78,19 +90,26 @@ def demo_checkpoint(out_dir: str | Path, ckpt: str | Path = SHIPPED, trials: int
 
 
 def demo(out_dir: str | Path, device: str = "auto", settings: dict | None = None, progress: bool = True) -> dict:
-    """collect -> train -> eval on a small built-in setting (`DEMO`, updated by `settings`); every
-    stage resumes if rerun. -> the evaluation results."""
+    """collect -> train -> (on-policy round: collect with that policy driving, train again) -> eval on a
+    small built-in setting (`DEMO`, updated by `settings`); every stage resumes if rerun. -> the
+    evaluation results of the last training."""
     s = {**DEMO, **(settings or {})}
     s["overrides"] = (*DEMO["overrides"], *(settings or {}).get("overrides", ()))  # later ones win
     out = output_dir(out_dir, "demo")
     t0 = time.perf_counter()
     sim_config = s.get("sim") or None
-    print(f"[1/3] collecting {s['episodes']} {s['expert']} demonstrations per task for {', '.join(s['tasks'])} "
+    rounds = 2 if s["onpolicy"] else 1
+    n_stages = 2 * rounds + 1
+    print(f"[1/{n_stages}] collecting {s['episodes']} {s['expert']} demonstrations per task for {', '.join(s['tasks'])} "
           f"-> {out / 'demos'}" + (f", and {s['perturbed']} more with the teacher perturbed in {s['perturb']:.0%} of "
                                    f"the steps -> {out / 'perturbed'}" if s["perturbed"] else ""))
-    sources, counts = [out / "demos", out / "perturbed"], [s["episodes"], s["perturbed"]]
+    sources, counts = [out / "demos"], [s["episodes"]]
     if s["perturbed"]:
-        _check_merged(sources, out / "data", counts)  # before collecting: a folder of another setting is refused
+        sources, counts = [*sources, out / "perturbed"], [*counts, s["perturbed"]]
+    if s["perturbed"]:  # before collecting anything: a folder merged for another setting is refused
+        _check_merged(sources, out / "data", counts)
+    if s["onpolicy"]:
+        _check_merged([*sources, out / "onpolicy"], out / "data_onpolicy", [*counts, s["onpolicy"]])
     collect.collect(s["tasks"], s["episodes"], out / "demos", workers=2, seed=0, progress=progress,
                     sim_config=sim_config, expert=s["expert"])
     data_dir = out / "demos"
@@ -99,27 +118,46 @@ def demo(out_dir: str | Path, device: str = "auto", settings: dict | None = None
                         sim_config=sim_config, expert=s["expert"], perturb=s["perturb"])
         data_dir = out / "data"
         _merge_once(sources, data_dir, counts)
-    run = out / s["variant"]
     cfg = load_config(Path(__file__).with_name("configs") / "default.yaml",
                       [f"model.variant={s['variant']}", f"train.steps={s['steps']}", f"device={device}",
                        *s["overrides"]])
-    print(f"[2/3] training {s['variant']} for {s['steps']} steps -> {run}")
+    run = out / s["variant"]
+    if s["onpolicy"]:  # DAgger's round: the first policy drives bursts, the teacher labels every step
+        driver = out / "driver"
+        print(f"[2/{n_stages}] training the first {s['variant']} policy for {s['steps']} steps -> {driver}")
+        _train_once(data_dir, driver, cfg, progress)
+        print(f"[3/{n_stages}] collecting {s['onpolicy']} episodes per task with it driving {s['onpolicy_share']:.0%} "
+              f"of the steps in bursts, labelled by the teacher -> {out / 'onpolicy'}")
+        collect.collect(s["tasks"], s["onpolicy"], out / "onpolicy", workers=2, seed=2, progress=progress,
+                        sim_config=sim_config, expert=s["expert"], policy=driver / "last.pt",
+                        policy_share=s["onpolicy_share"], max_attempts_factor=ONPOLICY_ATTEMPTS)
+        sources, counts = [*sources, out / "onpolicy"], [*counts, s["onpolicy"]]
+        data_dir = out / "data_onpolicy"
+        _merge_once(sources, data_dir, counts)
+    print(f"[{n_stages - 1}/{n_stages}] training {s['variant']} for {s['steps']} steps"
+          + (" from scratch on all of it" if s["onpolicy"] else "") + f" -> {run}")
+    _train_once(data_dir, run, cfg, progress)
     last = run / "last.pt"
-    resume = last.exists()
-    ck = foretac.read_checkpoint(last) if resume else None
-    changed = train.settings_changed(ck, cfg) if ck is not None else []
-    if changed:  # e.g. another --steps: neither resumed nor reused
-        raise UserError(f"'{run}' holds a run of another demo setting ({', '.join(changed)}); pass another --out, "
-                        f"or delete '{run}'.")
-    if not (ck is not None and ck["step"] >= cfg.train.steps):
-        train.train(data_dir, run, cfg, resume=resume, progress=progress)
-    print(f"[3/3] evaluating {s['trials']} closed-loop trials per task -> {run / 'eval_normal'}")
+    print(f"[{n_stages}/{n_stages}] evaluating {s['trials']} closed-loop trials per task -> {run / 'eval_normal'}")
     res = evaluate.evaluate(last, s["tasks"], s["trials"], run / "eval_normal", device=device, progress=progress,
                             workers=s["workers"])
     print(evaluate.results_table([res]))
     print(f"done in {time.perf_counter() - t0:.0f} s. data: {data_dir}  checkpoint: {last}  "
           f"results: {run / 'eval_normal' / 'results.json'}")
     return res
+
+
+def _train_once(data_dir: Path, run: Path, cfg, progress: bool) -> None:
+    """Train `cfg` on `data_dir` into `run`, resuming a run of the same settings and reusing a finished one;
+    a run folder of other training settings (e.g. another --steps) is refused, neither resumed nor reused."""
+    last = run / "last.pt"
+    ck = foretac.read_checkpoint(last) if last.exists() else None
+    changed = train.settings_changed(ck, cfg) if ck is not None else []
+    if changed:
+        raise UserError(f"'{run}' holds a run of another demo setting ({', '.join(changed)}); pass another --out, "
+                        f"or delete '{run}'.")
+    if not (ck is not None and ck["step"] >= cfg.train.steps):
+        train.train(data_dir, run, cfg, resume=ck is not None, progress=progress)
 
 
 def _check_merged(sources: list[Path], into: Path, counts: list[int]) -> bool:

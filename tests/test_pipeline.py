@@ -7,6 +7,7 @@ Run: python -m pytest -q tests/test_pipeline.py   (add -m "not slow" for the fas
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -900,10 +901,12 @@ def test_policy_keeps_tactile_history_and_executes_the_chunk_in_order(dataset, t
 @pytest.mark.slow
 def test_demo_runs_every_stage_with_its_sim_settings(tmp_path, monkeypatch):
     """pipeline.demo on a tiny setting: the demo's sim settings reach collection and evaluation, and its
-    overrides the training config beside the caller's; the training folder merges the plain and the
-    perturbed demonstrations, and a rerun keeps it only when it was merged from the same sources and counts (with
-    other counts it is refused before anything is collected)."""
-    settings = {"tasks": ("peg",), "episodes": 1, "perturbed": 1, "steps": 2, "trials": 1, "workers": 1,
+    overrides the training config beside the caller's; the first training folder merges the plain and the
+    perturbed demonstrations, the on-policy episodes are driven by the first policy, and the evaluated policy
+    is trained on all three; a rerun keeps a merged folder only when it was merged from the same sources and
+    counts (with other counts it is refused before anything is collected)."""
+    settings = {"tasks": ("peg",), "episodes": 1, "perturbed": 1, "onpolicy": 1,
+                "steps": 2, "trials": 1, "workers": 1,
                 "overrides": ["model.width=32", "model.expert_width=32", "model.n_heads=2", "train.batch_size=4",
                               "train.warmup_steps=1", "train.val_every=2", "train.ckpt_every=2"]}
     # a CPU that multiplies bf16 natively, whatever runs the test: the demo trains in what `auto` resolves to
@@ -923,6 +926,21 @@ def test_demo_runs_every_stage_with_its_sim_settings(tmp_path, monkeypatch):
     assert [(Path(m["folder"]).name, m["episodes"]) for m in meta["settings"]["merged"]] == [("demos", 1), ("perturbed", 1)]
     assert json.loads((tmp_path / "perturbed" / "meta.json").read_text())["settings"]["perturb"]["share"] == 0.25
     assert "perturb" not in json.loads((tmp_path / "demos" / "meta.json").read_text())["settings"]
+    # the on-policy round: driven by the first policy, merged with both, what the evaluated policy learnt from
+    driver = foretac.read_checkpoint(tmp_path / "driver" / "last.pt")
+    assert driver["config"] == ck["config"] and driver["step"] == ck["step"] == 2
+    onpolicy = json.loads((tmp_path / "onpolicy" / "meta.json").read_text())["settings"]
+    assert onpolicy["policy"] == {"sha256": hashlib.sha256((tmp_path / "driver" / "last.pt").read_bytes()).hexdigest(),
+                                  "share": pipeline.DEMO["onpolicy_share"]}
+    kept = [json.loads(line) for line in (tmp_path / "onpolicy" / "attempts.jsonl").read_text().splitlines()]
+    assert [a["success"] for a in kept][-1] and kept[-1]["policy_steps"] > 0  # the first policy did drive
+    mixed = json.loads((tmp_path / "data_onpolicy" / "meta.json").read_text())
+    assert [(Path(m["folder"]).name, m["episodes"]) for m in mixed["settings"]["merged"]] == [
+        ("demos", 1), ("perturbed", 1), ("onpolicy", 1)]
+    assert Path(ck["extra"]["data"]).name == "data_onpolicy" and Path(driver["extra"]["data"]).name == "data"
+    assert ck["extra"]["data_seeds"] == sorted(e["seed"] for e in mixed["episodes"])
+    assert driver["extra"]["data_seeds"] == sorted(e["seed"] for e in meta["episodes"])
+    assert len(ck["extra"]["data_seeds"]) == 3 and len(driver["extra"]["data_seeds"]) == 2
     pipeline._merge_once([tmp_path / "demos", tmp_path / "perturbed"], tmp_path / "data", [1, 1])  # the same: kept
     with pytest.raises(UserError, match="another demo setting"):
         pipeline._merge_once([tmp_path / "demos", tmp_path / "perturbed"], tmp_path / "data", [1, 2])
@@ -936,6 +954,8 @@ def test_demo_runs_every_stage_with_its_sim_settings(tmp_path, monkeypatch):
     monkeypatch.setattr(pipeline.collect, "collect", lambda *a, **k: pytest.fail("collected before the refusal"))
     with pytest.raises(UserError, match="another demo setting"):
         pipeline.demo(tmp_path, device="cpu", settings={**settings, "perturbed": 2}, progress=False)
+    with pytest.raises(UserError, match="another demo setting"):
+        pipeline.demo(tmp_path, device="cpu", settings={**settings, "onpolicy": 2}, progress=False)
 
 
 @pytest.mark.slow
