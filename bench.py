@@ -137,21 +137,9 @@ def run_config(preset: Preset, variant: str, protocol: str, seed: int, base: Pat
 
 
 def train_or_reuse(data_dir: Path, run: Path, cfg: Config, progress: bool) -> tuple[dict, bool]:
-    """Train `run` (resuming an interrupted one); a finished run with the same config is reused as it is,
-    one with another config is refused rather than mixed. -> (its summary, whether it was reused)."""
-    last = run / "last.pt"
-    if last.exists():
-        ck = foretac.read_checkpoint(last)
-        diff = train.settings_changed(ck, cfg)
-        if diff:
-            raise UserError(f"'{run}' holds a run with other settings ({', '.join(diff)}); pass another --out, "
-                            f"or the same preset, protocol and --set values to resume.")
-        train.check_same_episodes(ck, train.only_tasks(data.read_metadata(data_dir), cfg.train.tasks), run, data_dir)
-        summary = _read_json(run / "summary.json")
-        if ck["step"] >= cfg.train.steps and summary is not None:
-            train.check_same_precision(ck, cfg, foretac.resolve_device(cfg.device), run)  # a resume checks it itself
-            return summary, True
-    return train.train(data_dir, run, cfg, resume=last.exists(), progress=progress), False
+    """`train.train_or_reuse` with the bench's advice on a refused folder."""
+    return train.train_or_reuse(data_dir, run, cfg, progress,
+                                hint="pass another --out, or the same preset, protocol and --set values to resume.")
 
 
 def evaluate_or_reuse(last: Path, trials: int, out: Path, condition: str, device: str, preset: Preset,

@@ -26,7 +26,7 @@ import sim
 import synthetic
 import train
 from common import JOINTS, TASKS, UserError, output_dir, to_dict
-from config import load_config
+from config import Config, load_config
 
 
 # =============================================================================================
@@ -98,15 +98,13 @@ def demo(out_dir: str | Path, device: str = "auto", settings: dict | None = None
     out = output_dir(out_dir, "demo")
     t0 = time.perf_counter()
     sim_config = s.get("sim") or None
-    rounds = 2 if s["onpolicy"] else 1
-    n_stages = 2 * rounds + 1
+    n_stages = 5 if s["onpolicy"] else 3  # collect, (train, collect driven by it,) train, evaluate
     print(f"[1/{n_stages}] collecting {s['episodes']} {s['expert']} demonstrations per task for {', '.join(s['tasks'])} "
           f"-> {out / 'demos'}" + (f", and {s['perturbed']} more with the teacher perturbed in {s['perturb']:.0%} of "
                                    f"the steps -> {out / 'perturbed'}" if s["perturbed"] else ""))
     sources, counts = [out / "demos"], [s["episodes"]]
-    if s["perturbed"]:
-        sources, counts = [*sources, out / "perturbed"], [*counts, s["perturbed"]]
     if s["perturbed"]:  # before collecting anything: a folder merged for another setting is refused
+        sources, counts = [*sources, out / "perturbed"], [*counts, s["perturbed"]]
         _check_merged(sources, out / "data", counts)
     if s["onpolicy"]:
         _check_merged([*sources, out / "onpolicy"], out / "data_onpolicy", [*counts, s["onpolicy"]])
@@ -147,17 +145,10 @@ def demo(out_dir: str | Path, device: str = "auto", settings: dict | None = None
     return res
 
 
-def _train_once(data_dir: Path, run: Path, cfg, progress: bool) -> None:
-    """Train `cfg` on `data_dir` into `run`, resuming a run of the same settings and reusing a finished one;
-    a run folder of other training settings (e.g. another --steps) is refused, neither resumed nor reused."""
-    last = run / "last.pt"
-    ck = foretac.read_checkpoint(last) if last.exists() else None
-    changed = train.settings_changed(ck, cfg) if ck is not None else []
-    if changed:
-        raise UserError(f"'{run}' holds a run of another demo setting ({', '.join(changed)}); pass another --out, "
-                        f"or delete '{run}'.")
-    if not (ck is not None and ck["step"] >= cfg.train.steps):
-        train.train(data_dir, run, cfg, resume=ck is not None, progress=progress)
+def _train_once(data_dir: Path, run: Path, cfg: Config, progress: bool) -> None:
+    """`train.train_or_reuse`: a run folder of other training settings (e.g. another --steps) is refused."""
+    train.train_or_reuse(data_dir, run, cfg, progress, kind="of another demo setting",
+                         hint=f"pass another --out, or delete '{run}'.")
 
 
 def _check_merged(sources: list[Path], into: Path, counts: list[int]) -> bool:

@@ -283,6 +283,28 @@ def check_same_episodes(ck: dict, meta: dict, run: str | Path, data_dir: str | P
                         f"was trained on, or a new --out folder.")
 
 
+def train_or_reuse(data_dir: str | Path, run: Path, cfg: Config, progress: bool, kind: str = "with other settings",
+                   hint: str = "pass another --out, or the same settings to resume.") -> tuple[dict, bool]:
+    """Train `run` (resuming an interrupted one); a finished run with the same config is reused as it is,
+    one with another config is refused rather than mixed ("'run' holds a run `kind` (the keys); `hint`").
+    -> (its summary, whether it was reused)."""
+    last = run / "last.pt"
+    if last.exists():
+        ck = foretac.read_checkpoint(last)
+        diff = settings_changed(ck, cfg)
+        if diff:
+            raise UserError(f"'{run}' holds a run {kind} ({', '.join(diff)}); {hint}")
+        check_same_episodes(ck, only_tasks(data.read_metadata(data_dir), cfg.train.tasks), run, data_dir)
+        try:
+            summary = json.loads((run / "summary.json").read_text())
+        except (OSError, json.JSONDecodeError):  # missing or cut short: the run finishes again and rewrites it
+            summary = None
+        if ck["step"] >= cfg.train.steps and summary is not None:
+            check_same_precision(ck, cfg, foretac.resolve_device(cfg.device), run)  # a resume checks it itself
+            return summary, True
+    return train(data_dir, run, cfg, resume=last.exists(), progress=progress), False
+
+
 def train(data_dir: str | Path, out_dir: str | Path, cfg: Config, resume: bool = False, stop_at: int | None = None,
           progress: bool = True) -> dict:
     """Train `cfg.model.variant` on the episodes in `data_dir`; checkpoints and logs go to `out_dir`.
