@@ -44,7 +44,8 @@ import evaluate
 import foretac
 import sim
 import train
-from common import CONDITIONS, TASKS, VARIANTS, UserError, atomic_path, atomic_write_text, output_dir, to_dict
+from common import (CONDITIONS, TASKS, VARIANTS, UserError, atomic_path, atomic_write_text, output_dir,
+                    read_json_or_none, to_dict)
 from config import Config, load_config
 
 CONFIGS = Path(__file__).resolve().with_name("configs")
@@ -112,14 +113,6 @@ def _commit() -> str | None:
         return None
 
 
-def _read_json(path: Path) -> dict | None:
-    """A JSON file this bench wrote, or None when it is missing or was cut short (it is then made again)."""
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
-
-
 def seeds_for(variant: str, train_seeds: int, preset: Preset) -> list[int]:
     """Training seeds of a variant: `train_seeds` of them, at least `headline_seeds` for the headline pair."""
     return list(range(max(train_seeds, preset.headline_seeds) if variant in HEADLINE else train_seeds))
@@ -148,7 +141,7 @@ def evaluate_or_reuse(last: Path, trials: int, out: Path, condition: str, device
     checkpoint. -> (the results, whether they were reused)."""
     res_path = out / "results.json"
     step = int(foretac.read_checkpoint(last)["step"])
-    res = _read_json(res_path)
+    res = read_json_or_none(res_path)
     if res is not None and res.get("ckpt") == str(last) and res.get("ckpt_step") == step and \
             res["average"]["trials"] == trials * len(TASKS):
         return res, True
@@ -245,7 +238,7 @@ def bench(preset_name: str, out_dir: str | Path, protocol: str = "paper", train_
     output_dir(out, "bench")
     report: dict[str, Any] = {"preset": preset_name, "preset_settings": dataclasses.asdict(preset), "protocol": protocol,
                               "train_seeds": train_seeds, "commit": _commit(), "wall_s": {}, "runs": {}}
-    old = _read_json(out / "bench.json")  # an earlier call's report: its stage times survive a resume
+    old = read_json_or_none(out / "bench.json")  # an earlier call's report: its stage times survive a resume
     t0 = time.perf_counter()
     round_on = data_dir is None and driver_cfg is not None  # a folder given with --data is used as it is
     if data_dir is None:
@@ -268,7 +261,7 @@ def bench(preset_name: str, out_dir: str | Path, protocol: str = "paper", train_
     conditions_used = [c for c in CONDITIONS if c == "normal" or any(v in ROBUST for v in variants)]
     t0 = time.perf_counter()
     experts_path = out / "experts.json"
-    experts = _read_json(experts_path)
+    experts = read_json_or_none(experts_path)
     if experts is None or any(c not in experts.get("tactile", {}) for c in conditions_used):
         experts = run_experts(preset, conditions_used, progress)
         atomic_write_text(experts_path, json.dumps(experts, indent=2))

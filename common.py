@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import multiprocessing as mp
 import os
 import queue
@@ -257,10 +258,17 @@ def require(module: str, package: str, purpose: str) -> Any:
                         f"(or `pip install -r requirements-robot.txt`).") from None
 
 
+def read_json_or_none(path: str | os.PathLike) -> Any:
+    """A JSON file this project wrote, or None when it is missing or was cut short (the caller then makes it
+    again)."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
 def append_jsonl(path: str | os.PathLike, record: dict) -> None:
     """Append `record` as one JSON line and fsync, so a crash loses at most the line being written."""
-    import json
-
     with open(path, "a") as f:
         f.write(json.dumps(record) + "\n")
         f.flush()

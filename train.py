@@ -33,7 +33,7 @@ import torch
 
 import data
 import foretac
-from common import UserError, append_jsonl, atomic_write_text, output_dir
+from common import UserError, append_jsonl, atomic_write_text, output_dir, read_json_or_none
 from config import Config, ModelConfig, TrainConfig, config_diff
 from foretac import PolicyModule
 
@@ -295,10 +295,7 @@ def train_or_reuse(data_dir: str | Path, run: Path, cfg: Config, progress: bool,
         if diff:
             raise UserError(f"'{run}' holds a run {kind} ({', '.join(diff)}); {hint}")
         check_same_episodes(ck, only_tasks(data.read_metadata(data_dir), cfg.train.tasks), run, data_dir)
-        try:
-            summary = json.loads((run / "summary.json").read_text())
-        except (OSError, json.JSONDecodeError):  # missing or cut short: the run finishes again and rewrites it
-            summary = None
+        summary = read_json_or_none(run / "summary.json")  # None: the run finishes again and rewrites it
         if ck["step"] >= cfg.train.steps and summary is not None:
             check_same_precision(ck, cfg, foretac.resolve_device(cfg.device), run)  # a resume checks it itself
             return summary, True
