@@ -182,16 +182,7 @@ def onpolicy_round(preset: Preset, out: Path, base: Path, cfg: Config, image_siz
                           image_size=image_size, policy=driver / "last.pt", policy_share=preset.onpolicy_share,
                           max_attempts_factor=10)
     mixed = out / "data_mixed"
-    sources = [data.read_metadata(f)["settings"] for f in (base, onpolicy)]
-    if (mixed / data.META_NAME).is_file():  # merge_folders renames a whole folder into place, or nothing
-        merged = data.read_metadata(mixed).get("settings", {}).get("merged", [])
-        if [(m.get("settings"), m.get("episodes")) for m in merged] != [(x, half) for x in sources]:
-            raise UserError(f"'{mixed}' was merged from other data than '{base}' and '{onpolicy}' hold now; "
-                            f"delete it and rerun to merge them again.")
-        merge_ran = False
-    else:
-        data.merge_folders([base, onpolicy], mixed, episodes=half, sim_defaults=to_dict(sim.SimConfig()))
-        merge_ran = True
+    merge_ran = data.merge_once([base, onpolicy], mixed, [half, half], sim_defaults=to_dict(sim.SimConfig()))
     record = {"share": preset.onpolicy_share, "driver_seed": preset.driver_seed, "episodes_per_task": half,
               "driver": {"checkpoint": str(driver / "last.pt"), "config": dataclasses.asdict(cfg), "train": summary},
               "collect": {t: {k: r[k] for k in ("episodes", "attempts", "failures")} for t, r in got["tasks"].items()},

@@ -362,6 +362,40 @@ def merge_folders(sources: Sequence[str | os.PathLike], out: str | os.PathLike,
     return read_metadata(out)
 
 
+def check_merged(into: str | os.PathLike, sources: Sequence[str | os.PathLike], counts: Sequence[int | None],
+                 settings: Sequence[dict] | None = None) -> bool:
+    """Whether `into` already holds the merge (`merge_folders`) of `counts[i]` episodes a task of each
+    `sources[i]`: False while it holds nothing; a UserError when it was merged from other folders or
+    counts, or, given `settings` (each source's recorded settings now), from folders that held other data
+    then. The folders alone can be checked before the sources exist, so a rerun with another setting is
+    refused before it collects anything."""
+    into = Path(into)
+    if not into.exists() or (into.is_dir() and not any(into.iterdir())):
+        return False
+    merged = (read_metadata(into).get("settings") or {}).get("merged", [])  # corrupted -> UserError
+    had = [(str(Path(m.get("folder", "")).resolve()), m.get("episodes")) for m in merged]
+    same = had == [(str(Path(f).resolve()), n) for f, n in zip(sources, counts)]
+    if same and settings is not None:
+        same = [m.get("settings") for m in merged] == list(settings)
+    if not same:
+        names = ", ".join(f"'{f}'" for f in sources)
+        raise UserError(f"'{into}' was merged from other data than {names} hold now (another setting); delete "
+                        f"'{into}' or pass another --out, and rerun.")
+    return True
+
+
+def merge_once(sources: Sequence[str | os.PathLike], into: str | os.PathLike, counts: Sequence[int | None],
+               sim_defaults: dict | None = None) -> bool:
+    """`merge_folders(sources, into, counts)` unless `into` already holds that very merge (`check_merged`,
+    with the sources' recorded settings), so that a resumed job reuses it and one with other data is
+    refused. -> whether the merge ran."""
+    settings = [read_metadata(f).get("settings") for f in sources]
+    if check_merged(into, sources, counts, settings):
+        return False
+    merge_folders(sources, into, list(counts), sim_defaults=sim_defaults)
+    return True
+
+
 def metadata_files(meta: dict) -> list[Path]:
     """Paths of every episode listed in a metadata dict from `read_metadata`."""
     return [Path(meta["folder"]) / e["file"] for e in meta["episodes"]]

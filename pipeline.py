@@ -25,7 +25,7 @@ import foretac
 import sim
 import synthetic
 import train
-from common import JOINTS, TASKS, UserError, output_dir, to_dict
+from common import JOINTS, TASKS, output_dir, to_dict
 from config import Config, load_config
 
 
@@ -105,9 +105,9 @@ def demo(out_dir: str | Path, device: str = "auto", settings: dict | None = None
     sources, counts = [out / "demos"], [s["episodes"]]
     if s["perturbed"]:  # before collecting anything: a folder merged for another setting is refused
         sources, counts = [*sources, out / "perturbed"], [*counts, s["perturbed"]]
-        _check_merged(sources, out / "data", counts)
+        data.check_merged(out / "data", sources, counts)
     if s["onpolicy"]:
-        _check_merged([*sources, out / "onpolicy"], out / "data_onpolicy", [*counts, s["onpolicy"]])
+        data.check_merged(out / "data_onpolicy", [*sources, out / "onpolicy"], [*counts, s["onpolicy"]])
     collect.collect(s["tasks"], s["episodes"], out / "demos", workers=2, seed=0, progress=progress,
                     sim_config=sim_config, expert=s["expert"])
     data_dir = out / "demos"
@@ -115,7 +115,7 @@ def demo(out_dir: str | Path, device: str = "auto", settings: dict | None = None
         collect.collect(s["tasks"], s["perturbed"], out / "perturbed", workers=2, seed=1, progress=progress,
                         sim_config=sim_config, expert=s["expert"], perturb=s["perturb"])
         data_dir = out / "data"
-        _merge_once(sources, data_dir, counts)
+        data.merge_once(sources, data_dir, counts, sim_defaults=to_dict(sim.SimConfig()))
     cfg = load_config(Path(__file__).with_name("configs") / "default.yaml",
                       [f"model.variant={s['variant']}", f"train.steps={s['steps']}", f"device={device}",
                        *s["overrides"]])
@@ -131,7 +131,7 @@ def demo(out_dir: str | Path, device: str = "auto", settings: dict | None = None
                         policy_share=s["onpolicy_share"], max_attempts_factor=ONPOLICY_ATTEMPTS)
         sources, counts = [*sources, out / "onpolicy"], [*counts, s["onpolicy"]]
         data_dir = out / "data_onpolicy"
-        _merge_once(sources, data_dir, counts)
+        data.merge_once(sources, data_dir, counts, sim_defaults=to_dict(sim.SimConfig()))
     print(f"[{n_stages - 1}/{n_stages}] training {s['variant']} for {s['steps']} steps"
           + (" from scratch on all of it" if s["onpolicy"] else "") + f" -> {run}")
     _train_once(data_dir, run, cfg, progress)
@@ -149,25 +149,6 @@ def _train_once(data_dir: Path, run: Path, cfg: Config, progress: bool) -> None:
     """`train.train_or_reuse`: a run folder of other training settings (e.g. another --steps) is refused."""
     train.train_or_reuse(data_dir, run, cfg, progress, kind="of another demo setting",
                          hint=f"pass another --out, or delete '{run}'.")
-
-
-def _check_merged(sources: list[Path], into: Path, counts: list[int]) -> bool:
-    """Whether the demo's merged folder `into` exists; raises UserError if it was merged from other sources or
-    counts (another demo setting), so that a rerun is refused before it collects anything."""
-    if not into.exists():
-        return False
-    meta = data.read_metadata(into)  # corrupted -> UserError
-    had = [(str(Path(m["folder"]).resolve()), m["episodes"]) for m in (meta.get("settings") or {}).get("merged", [])]
-    if had != [(str(p.resolve()), n) for p, n in zip(sources, counts)]:
-        raise UserError(f"'{into}' holds data of another demo setting; pass another --out, or delete '{into}'.")
-    return True
-
-
-def _merge_once(sources: list[Path], into: Path, counts: list[int]) -> None:
-    """The demo's training folder: `counts` episodes a task of each source merged into `into` (data.merge_folders,
-    whole or not at all); on a rerun the folder is kept when it was merged from the same sources and counts."""
-    if not _check_merged(sources, into, counts):
-        data.merge_folders(sources, into, counts, sim_defaults=to_dict(sim.SimConfig()))
 
 
 def _peak_rss_mb() -> float:

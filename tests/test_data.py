@@ -995,6 +995,31 @@ def test_merge_takes_the_first_episodes_of_each_folder_and_refuses_what_does_not
     assert not (tmp_path / "bad").exists()
 
 
+def test_merge_once_reuses_the_same_merge_and_refuses_another(tmp_path):
+    """merge_once merges once and then reuses the folder; other counts, other folders or a source whose
+    recorded settings changed since are refused, and check_merged alone needs no source to exist."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    for folder, seed in ((a, 0), (b, 1)):
+        collect.collect(["peg"], 2, folder, seed=seed, image_size=IMG, progress=False, env_factory=fake_factory)
+    ab = tmp_path / "ab"
+    assert not data.check_merged(ab, [a, tmp_path / "not yet"], [1, 1])  # nothing there yet: nothing to check
+    ab.mkdir()  # an empty folder is no merge either
+    assert data.merge_once([a, b], ab, [1, 1]) is True
+    merged = (ab / "meta.json").read_text()
+    assert data.merge_once([a, b], ab, [1, 1]) is False and (ab / "meta.json").read_text() == merged
+    assert data.check_merged(ab, [a, b], [1, 1])
+    for sources, counts in (([a, b], [1, 2]), ([b, a], [1, 1]), ([a, tmp_path / "c"], [1, 1])):
+        with pytest.raises(UserError, match="was merged from other data"):
+            data.check_merged(ab, sources, counts)
+    meta = json.loads((b / "meta.json").read_text())
+    meta["settings"]["seed"] = 7  # b now holds other data than it did when merged
+    (b / "meta.json").write_text(json.dumps(meta))
+    assert data.check_merged(ab, [a, b], [1, 1])  # the folders alone still match
+    with pytest.raises(UserError, match="was merged from other data"):
+        data.merge_once([a, b], ab, [1, 1])
+    assert (ab / "meta.json").read_text() == merged
+
+
 def test_cell_difference_fills_older_cells_from_the_defaults():
     """A field an older cell lacks has its default; with defaults only the code's fields count; without
     them every field of either cell does."""

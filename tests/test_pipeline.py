@@ -941,9 +941,9 @@ def test_demo_runs_every_stage_with_its_sim_settings(tmp_path, monkeypatch):
     assert ck["extra"]["data_seeds"] == sorted(e["seed"] for e in mixed["episodes"])
     assert driver["extra"]["data_seeds"] == sorted(e["seed"] for e in meta["episodes"])
     assert len(ck["extra"]["data_seeds"]) == 3 and len(driver["extra"]["data_seeds"]) == 2
-    pipeline._merge_once([tmp_path / "demos", tmp_path / "perturbed"], tmp_path / "data", [1, 1])  # the same: kept
-    with pytest.raises(UserError, match="another demo setting"):
-        pipeline._merge_once([tmp_path / "demos", tmp_path / "perturbed"], tmp_path / "data", [1, 2])
+    assert not data.merge_once([tmp_path / "demos", tmp_path / "perturbed"], tmp_path / "data", [1, 1])  # kept
+    with pytest.raises(UserError, match="was merged from other data"):
+        data.merge_once([tmp_path / "demos", tmp_path / "perturbed"], tmp_path / "data", [1, 2])
     # a rerun with other training steps neither resumes the run nor evaluates it as if it were of these steps
     with pytest.raises(UserError, match=r"another demo setting \(.*steps"):
         pipeline.demo(tmp_path, device="cpu", settings={**settings, "steps": 3}, progress=False)
@@ -952,9 +952,9 @@ def test_demo_runs_every_stage_with_its_sim_settings(tmp_path, monkeypatch):
         pipeline.demo(tmp_path, device="cpu", settings={**settings, "steps": 1}, progress=False)
     # a rerun with other counts is refused before it collects anything into the sources
     monkeypatch.setattr(pipeline.collect, "collect", lambda *a, **k: pytest.fail("collected before the refusal"))
-    with pytest.raises(UserError, match="another demo setting"):
+    with pytest.raises(UserError, match="was merged from other data"):
         pipeline.demo(tmp_path, device="cpu", settings={**settings, "perturbed": 2}, progress=False)
-    with pytest.raises(UserError, match="another demo setting"):
+    with pytest.raises(UserError, match="was merged from other data"):
         pipeline.demo(tmp_path, device="cpu", settings={**settings, "onpolicy": 2}, progress=False)
 
 
