@@ -365,22 +365,30 @@ def merge_folders(sources: Sequence[str | os.PathLike], out: str | os.PathLike,
 def check_merged(into: str | os.PathLike, sources: Sequence[str | os.PathLike], counts: Sequence[int | None],
                  settings: Sequence[dict] | None = None) -> bool:
     """Whether `into` already holds the merge (`merge_folders`) of `counts[i]` episodes a task of each
-    `sources[i]`: False while it holds nothing; a UserError when it was merged from other folders or
-    counts, or, given `settings` (each source's recorded settings now), from folders that held other data
-    then. The folders alone can be checked before the sources exist, so a rerun with another setting is
-    refused before it collects anything."""
+    `sources[i]`: False while it holds nothing; a UserError naming the first difference when it was merged
+    from other data. Given `settings` (each source's recorded settings now), the sources are compared by
+    them, so a moved or renamed output folder still resumes; without, by their paths, which can be checked
+    before the sources exist, so that a rerun with another setting is refused before it collects anything."""
     into = Path(into)
     if not into.exists() or (into.is_dir() and not any(into.iterdir())):
         return False
+    fix = f"delete '{into}' or pass another --out, and rerun"
+    if not (into / META_NAME).is_file():
+        raise UserError(f"'{into}' is not a merged data folder (no {META_NAME}); {fix}.")
     merged = (read_metadata(into).get("settings") or {}).get("merged", [])  # corrupted -> UserError
-    had = [(str(Path(m.get("folder", "")).resolve()), m.get("episodes")) for m in merged]
-    same = had == [(str(Path(f).resolve()), n) for f, n in zip(sources, counts)]
-    if same and settings is not None:
-        same = [m.get("settings") for m in merged] == list(settings)
-    if not same:
-        names = ", ".join(f"'{f}'" for f in sources)
-        raise UserError(f"'{into}' was merged from other data than {names} hold now (another setting); delete "
-                        f"'{into}' or pass another --out, and rerun.")
+    now = list(settings) if settings is not None else [None] * len(sources)
+    why = None if len(merged) == len(sources) else f"{len(merged)} folders, not {len(sources)}"
+    for m, f, n, s in zip(merged, sources, counts, now):
+        if why:
+            break
+        if m.get("episodes") != n:
+            why = f"{m.get('episodes')} episodes a task of '{m.get('folder')}', not {n}"
+        elif settings is not None and m.get("settings") != s:
+            why = f"'{f}' now holds data of other settings"
+        elif settings is None and Path(m.get("folder", "")).resolve() != Path(f).resolve():
+            why = f"'{m.get('folder')}', not '{f}'"
+    if why:
+        raise UserError(f"'{into}' was merged from other data ({why}); {fix}.")
     return True
 
 

@@ -1011,6 +1011,12 @@ def test_merge_once_reuses_the_same_merge_and_refuses_another(tmp_path):
     for sources, counts in (([a, b], [1, 2]), ([b, a], [1, 1]), ([a, tmp_path / "c"], [1, 1])):
         with pytest.raises(UserError, match="was merged from other data"):
             data.check_merged(ab, sources, counts)
+    moved = tmp_path / "moved"  # the sources moved: the folders differ, their data do not
+    shutil.copytree(a, moved / "a")
+    shutil.copytree(b, moved / "b")
+    assert data.merge_once([moved / "a", moved / "b"], ab, [1, 1]) is False
+    with pytest.raises(UserError, match="was merged from other data"):
+        data.check_merged(ab, [moved / "a", moved / "b"], [1, 1])  # the paths alone no longer match
     meta = json.loads((b / "meta.json").read_text())
     meta["settings"]["seed"] = 7  # b now holds other data than it did when merged
     (b / "meta.json").write_text(json.dumps(meta))
@@ -1018,6 +1024,12 @@ def test_merge_once_reuses_the_same_merge_and_refuses_another(tmp_path):
     with pytest.raises(UserError, match="was merged from other data"):
         data.merge_once([a, b], ab, [1, 1])
     assert (ab / "meta.json").read_text() == merged
+    (tmp_path / "file").write_text("x")
+    (tmp_path / "nometa").mkdir()
+    (tmp_path / "nometa" / "x.npz").write_text("x")
+    for into in (tmp_path / "file", tmp_path / "nometa"):
+        with pytest.raises(UserError, match="is not a merged data folder"):
+            data.check_merged(into, [a, b], [1, 1])
 
 
 def test_cell_difference_fills_older_cells_from_the_defaults():
