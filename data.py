@@ -376,17 +376,16 @@ def check_merged(into: str | os.PathLike, sources: Sequence[str | os.PathLike], 
     if not (into / META_NAME).is_file():
         raise UserError(f"'{into}' is not a merged data folder (no {META_NAME}); {fix}.")
     merged = (read_metadata(into).get("settings") or {}).get("merged", [])  # corrupted -> UserError
-    now = list(settings) if settings is not None else [None] * len(sources)
-    why = None if len(merged) == len(sources) else f"{len(merged)} folders, not {len(sources)}"
-    for m, f, n, s in zip(merged, sources, counts, now):
-        if why:
-            break
+    def difference(m: dict, f: str | os.PathLike, n: int | None, s: dict | None) -> str | None:
         if m.get("episodes") != n:
-            why = f"{m.get('episodes')} episodes a task of '{m.get('folder')}', not {n}"
-        elif settings is not None and m.get("settings") != s:
-            why = f"'{f}' now holds data of other settings"
-        elif settings is None and Path(m.get("folder", "")).resolve() != Path(f).resolve():
-            why = f"'{m.get('folder')}', not '{f}'"
+            return f"{m.get('episodes')} episodes a task of '{m.get('folder')}', not {n}"
+        if settings is not None:
+            return None if m.get("settings") == s else f"'{f}' now holds data of other settings"
+        return None if Path(m.get("folder", "")).resolve() == Path(f).resolve() else f"'{m.get('folder')}', not '{f}'"
+
+    now = settings if settings is not None else [None] * len(sources)
+    why = (f"{len(merged)} folders, not {len(sources)}" if len(merged) != len(sources)
+           else next((d for d in map(difference, merged, sources, counts, now) if d), None))
     if why:
         raise UserError(f"'{into}' was merged from other data ({why}); {fix}.")
     return True
