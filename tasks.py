@@ -43,8 +43,7 @@ Design choices
   point, turned into joint targets by `kinematics.ur_ik`. Every controller adds 0.5-0.8 s free-space
   detours of 1-2.5 cm that it returns from (`detours`; executed, but recorded as the unperturbed path,
   as in DART, so demonstrations show recoveries and never the detour itself); the peg's last approach
-  above the block may also veer 2-6 mm sideways and come back before contact, and the chip's descent
-  5-30 mm, back on its path halfway down (`AIM_SIZE`). `oracle` reads the
+  above the block may also veer 2-6 mm sideways and come back before contact. `oracle` reads the
   hidden variable; `nominal` assumes the nominal value (hole where drawn, 80 g chip, 3/4 turn, 1000 N/m board);
   `tactile` gets it from the pads: slides the peg toward the weaker pad while the chamfer pushes, raises
   the grip 1.5x each time a 12 mm lift test shows slip, turns the cap a quarter at a time and tests
