@@ -583,9 +583,6 @@ class Expert:
     PERTURB_P, PERTURB_SIZE = 0.5, (0.01, 0.025)  # chance per free-space move, size (m) of a detour
     FINE_P, FINE_SIZE = 0.5, (0.002, 0.006)  # chance per final approach, size (m) of its sideways detour: the
     #   few mm by which a learned policy arrives beside the peg's hole, which the free-space detours never show
-    AIM_SIZE, AIM_END = (0.005, 0.03), 0.5  # sideways detour of the chip's descent, back on the path halfway
-    #   down (fingertips still 2.5 cm above the chip): the 1-3 cm by which a learned policy arrives beside the
-    #   chip when it misreads the chip's position, a state the demonstrations otherwise never show
     CHIP_RELEASE_Z = 0.012  # m, fingertips above the tray floor where the chip teacher opens: a policy that
     #   descends a few mm further still opens above the floor instead of pressing the chip onto it (the chip
     #   then slides up the pads as in a failed slip test, and a policy answers with a squeeze)
@@ -635,13 +632,11 @@ class Expert:
         return a
 
     def _move(self, target, speed: float, yaw: float | None = None, grip: float | None = None,
-              perturb: bool = False, fine: bool = False, fine_size: tuple[float, float] | None = None,
-              fine_end: float = 0.8) -> Iterator[np.ndarray]:
+              perturb: bool = False, fine: bool = False) -> Iterator[np.ndarray]:
         """Smoothstep Cartesian move of the TCP (and yaw, grip) to the target at about `speed` m/s.
 
         `perturb`: maybe a free-space detour (`PERTURB_*`). `fine`: maybe a sideways (x-y) detour of a few mm
-        (`FINE_*`, or `fine_size` in m) over the first `fine_end` of the move, for a last approach that ends
-        just above a contact."""
+        (`FINE_*`) over the first 80 % of the move, for a last approach that ends just above a contact."""
         p0, y0, g0 = self.tcp.copy(), self.yaw, self.grip
         p1 = np.asarray(target, dtype=float)
         y1 = y0 if yaw is None else yaw
@@ -657,8 +652,8 @@ class Expert:
             bump = (d, start, min(n, start + int(self.rng.integers(30, 50))))  # 0.5-0.8 s: < 0.1 g
         elif fine and self.detours and self.rng.random() < self.FINE_P:
             d = np.append(self.rng.normal(size=2), 0.0)
-            d *= self.rng.uniform(*(fine_size or self.FINE_SIZE)) / np.linalg.norm(d)
-            bump = (d, 0, max(2, int(fine_end * n)))  # back on the path for the rest of the move
+            d *= self.rng.uniform(*self.FINE_SIZE) / np.linalg.norm(d)
+            bump = (d, 0, max(2, int(0.8 * n)))  # back on the path before the last fifth of the move
         self.free_space = perturb
         for i in range(1, n + 1):
             s = i / n
@@ -783,7 +778,7 @@ class Expert:
             if self.mode == "tactile":  # below the weakest chip's breaking force (2x its holding force)
                 force = 0.7 * cfg.chip_break_ratio[0] * hold_nom * cfg.chip_mass_range[0] / m_nom
         yield from self._move((cx, cy, 0.10), 0.15, grip=g_open, perturb=True)
-        yield from self._move((cx, cy, z_grasp), 0.08, fine=True, fine_size=self.AIM_SIZE, fine_end=self.AIM_END)
+        yield from self._move((cx, cy, z_grasp), 0.08)
         yield from self._move((cx, cy, z_grasp), 0.1, grip=self._grip_for(half[1], force))
         yield from self._hold(6)  # the fingers close onto the chip
         if self.mode == "tactile":
@@ -819,8 +814,7 @@ class Expert:
     def _script_cap(self) -> Iterator[np.ndarray]:
         t, cfg = self.env.task, self.env.cfg
         (bx, by), r = t.visible["bottle_xy"], t.visible["cap_r"]
-        z_grasp = t.CAP_Z - t.CAP_H / 2 - 0.005 + cfg.pad_size[1] / 2  # fingertips 5 mm below the cap's rim: a
-        #   learned pull that overshoots the 8 mm slide test by a few mm still keeps the pads on the cap
+        z_grasp = t.CAP_Z - t.CAP_H / 2 + 0.003 + cfg.pad_size[1] / 2  # fingertips 3 mm above the cap's rim
         g_open, g_close = self._grip_for(r, 0.0) - 0.3, self._grip_for(r, 12.0)
         yield from self._move((bx, by, 0.20), 0.15, grip=g_open, perturb=True)
         yield from self._move((bx, by, z_grasp), 0.08)

@@ -647,38 +647,6 @@ def test_peg_teachers_last_approach_detours_sideways_by_mm_and_is_back_before_co
         env.close()
 
 
-def test_chip_teachers_descent_detours_sideways_by_cm_and_is_back_high_above_the_chip():
-    """The chip's aim detour: x-y only, within AIM_SIZE, executed but not recorded, over while the
-    fingertips are still 2 cm above the chip's top (the fingers never touch it during the detour)."""
-    env = sim.Env("chip", render=False, config=sim.SimConfig(pose_scale=0.0))
-    lo, hi = tasks.Expert.AIM_SIZE
-    top = 2 * tasks.ChipTask.CHIP_HALF[2]
-    try:
-        found = 0
-        for seed in range(8):  # an aim detour in about half of the episodes
-            obs, _ = env.reset(seed=seed)
-            ex = tasks.Expert(env, "tactile")
-            sizes, lowest, touched = [], np.inf, False
-            for _ in range(200):
-                a = ex.act(obs)
-                if ex.offset.any() and ex.offset[2] == 0:  # free-space detours always rise a little
-                    sizes.append(np.linalg.norm(ex.offset))
-                    assert not np.array_equal(a, ex.label)
-                    lowest = min(lowest, ex.tcp[2] - env.cfg.pad_size[1] / 2 - top)
-                    touched |= tasks._contact_force(env.task.cid, env.robot, env.task.chip) > 0
-                obs, _, term, trunc, _ = env.step(a)
-                if term or trunc:
-                    break
-            if sizes:
-                found += 1
-                assert 0.8 * lo <= max(sizes) <= hi + 1e-9, (seed, max(sizes))
-                assert lowest > 0.02, (seed, lowest)
-                assert not touched
-        assert found >= 2, f"only {found} aim detours in 8 chip episodes"
-    finally:
-        env.close()
-
-
 @pytest.mark.parametrize("mode", ["tactile", "oracle"])
 def test_chip_teacher_opens_with_the_chip_above_the_tray_floor(mode):
     """The chip teacher opens over the tray while the chip still hangs clear of its floor (by about
