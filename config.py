@@ -32,6 +32,7 @@ MODEL_INT_RANGES: dict[str, tuple[int, int, str]] = {
     "width": (1, 4096, ""),
     "n_heads": (1, 4096, ""),
     "patch_size": (1, 256, ""),
+    "vision_keypoints": (0, 256, "spatial-softmax keypoints per view; 0 turns the readout off"),
     "vit_layers": (0, 48, ""),
     "vl_layers": (0, 48, ""),
     "vocab_size": (2, 1_000_000, "bucket 0 is padding"),
@@ -89,6 +90,11 @@ class ModelConfig:
     stem_channels: tuple[int, ...] = (8, 16, 32)  # output channels of the conv stem's stride-2 3×3
     #   convolutions, one entry per convolution (each halves the resolution); narrow, so that the stem
     #   stays a small part of a training step on a CPU
+    vision_keypoints: int = 0  # K_kp: spatial-softmax keypoints per view (Levine et al. 2016, the readout of
+    #   robomimic's and Diffusion Policy's image encoders), read from the conv stem's feature map at 1/4 of the
+    #   image (after its second convolution); their expected image coordinates become one more token per view,
+    #   so that where an object lies in the wrist view reaches the backbone as numbers rather than as which of
+    #   the 4×4 patches it falls in. Deviation: SigLIP has no such readout; 0 turns it off
     image_shift: int = 2  # training augmentation: each view is translated by up to ± this many pixels
     #   (replicate padding, as in DrQ / Diffusion Policy's random crop); 0 turns it off
     vit_layers: int = 2  # per-view ViT blocks
@@ -170,6 +176,9 @@ class ModelConfig:
             elif self.patch_size % 2 ** n:
                 bad.append(f"vision_stem 'conv' with {n} stride-2 convolutions (stem_channels) needs a patch_size "
                            f"that is a multiple of {2 ** n}, got {self.patch_size}")
+        if self.vision_keypoints and self.vision_stem != "conv":
+            bad.append(f"vision_keypoints {self.vision_keypoints} needs vision_stem 'conv' (the keypoints are read from "
+                       f"its feature map); set vision_keypoints=0 or vision_stem=conv")
         if not 0 <= self.image_shift < self.image_size // 2:
             bad.append(f"image_shift {self.image_shift} must lie in [0, image_size/2)")
         if self.width % self.n_heads or self.expert_width % self.n_heads:

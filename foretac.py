@@ -187,7 +187,8 @@ class Tokenizer:
 
 
 class VisionEncoder(nn.Module):
-    """A tiny ViT shared by the views: patch tokens (linear or conv stem), view + position embeddings, blocks."""
+    """A tiny ViT shared by the views: patch tokens (linear or conv stem), view + position embeddings, blocks;
+    with `vision_keypoints`, one more token per view made from the stem's spatial-softmax keypoints."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -203,6 +204,15 @@ class VisionEncoder(nn.Module):
             k = cfg.patch_size // 2 ** len(cfg.stem_channels)
             self.stem = nn.Sequential(*layers, nn.Conv2d(chans[-1], cfg.width, k, stride=k))
         self.pos = nn.Parameter(0.02 * torch.randn(1, n_patches, cfg.width))
+        self.n_kp = cfg.vision_keypoints
+        if self.n_kp:  # read after min(2, n) convolutions: the stem layer of index kp_at takes that map in
+            m = min(2, len(cfg.stem_channels))
+            self.kp_at = 2 * m
+            self.kp_conv = nn.Conv2d(cfg.stem_channels[m - 1], self.n_kp, 1)  # one heat map per keypoint
+            self.kp_log_beta = nn.Parameter(torch.tensor(math.log(10.0)))  # log inverse temperature: a
+            #   freshly initialized head's maps vary by tenths, so β = 1 would start every keypoint near the centre
+            self.kp_proj = nn.Linear(2 * self.n_kp, cfg.width)
+            self.kp_pos = nn.Parameter(0.02 * torch.randn(1, 1, cfg.width))
         self.view = nn.Parameter(0.02 * torch.randn(cfg.n_cams, 1, cfg.width))
         self.blocks = nn.ModuleList(Block(cfg.width, cfg.n_heads, cfg.mlp_ratio) for _ in range(cfg.vit_layers))
         self.norm = nn.LayerNorm(cfg.width)
@@ -214,13 +224,42 @@ class VisionEncoder(nn.Module):
         if self.stem_kind == "patch":
             x = x.view(B * V, C, Hi // p, p, Wi // p, p).permute(0, 2, 4, 1, 3, 5)  # [B·V, Hi/p, Wi/p, C, p, p]
             x = self.patch(x.reshape(B * V, -1, C * p * p))  # [B·V, P, D]
+            x = x + self.pos
         else:
-            x = self.stem(x.view(B * V, C, Hi, Wi)).flatten(2).transpose(1, 2)  # [B·V, P, D]
-        x = x + self.pos
+            x = x.view(B * V, C, Hi, Wi)
+            for i, layer in enumerate(self.stem):
+                if self.n_kp and i == self.kp_at:
+                    uv = spatial_softmax(self.kp_conv(x), self.kp_log_beta)  # [B·V, K_kp, 2]
+                x = layer(x)
+            x = x.flatten(2).transpose(1, 2) + self.pos  # [B·V, P, D]
+            if self.n_kp:
+                kp = self.kp_proj(uv.flatten(1).to(x.dtype))[:, None] + self.kp_pos  # [B·V, 1, D]
+                x = torch.cat([x, kp], dim=1)  # [B·V, P+1, D]
         for blk in self.blocks:
             x = blk(x)
-        x = self.norm(x).view(B, V, -1, x.shape[-1]) + self.view  # [B, V, P, D]
-        return x.flatten(1, 2)  # [B, V·P, D]
+        x = self.norm(x).view(B, V, -1, x.shape[-1]) + self.view  # [B, V, P(+1), D]
+        return x.flatten(1, 2)  # [B, V·P(+1), D]
+
+
+def spatial_softmax(heat: torch.Tensor, log_beta: torch.Tensor) -> torch.Tensor:
+    """Expected image coordinates of each channel's softmax over its pixels (Levine et al. 2016, Eq. 3).
+
+    | tensor   | shape         | meaning                                                        |
+    |----------|---------------|----------------------------------------------------------------|
+    | heat     | [N, K, h, w]  | K heat maps                                                    |
+    | log_beta | []            | log inverse temperature: larger -> the softmax nearer an argmax |
+    | return   | [N, K, 2]     | (u, v) in [-1, 1]: u left -> right (columns), v top -> bottom  |
+
+    Pixel centres lie at linspace(-1, 1), so a one-hot map returns its pixel's coordinates exactly and a
+    flat map returns (0, 0). Computed in float32 whatever the autocast precision.
+    """
+    N, K, h, w = heat.shape
+    prob = torch.softmax(heat.float().flatten(2) * log_beta.float().exp(), dim=-1).view(N, K, h, w)
+    cols = torch.linspace(-1.0, 1.0, w, device=heat.device)  # [w]
+    rows = torch.linspace(-1.0, 1.0, h, device=heat.device)  # [h]
+    u = (prob.sum(2) * cols).sum(-1)  # [N, K], the column marginal against column coordinates
+    v = (prob.sum(3) * rows).sum(-1)  # [N, K]
+    return torch.stack([u, v], dim=-1)
 
 
 def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | None = None) -> torch.Tensor:

@@ -10,6 +10,7 @@ model:
   patch_size: 16
   vision_stem: conv
   stem_channels: [8, 16, 32]
+  vision_keypoints: 0
   image_shift: 2
   vit_layers: 2
   vl_layers: 2

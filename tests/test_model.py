@@ -694,6 +694,58 @@ def test_vision_stem_tokens_see_their_own_patch(stem):
     assert 2 in changed and changed <= reach, sorted(changed)  # nothing of view 1 (tokens ≥ side²)
 
 
+def test_spatial_softmax_returns_the_peak_the_centre_and_the_midpoint():
+    """A one-hot map gives its pixel's coordinates (u along columns, v along rows, pixel centres at
+    linspace(-1, 1)); a flat map the centre; two equal peaks their midpoint; a cooler softmax less."""
+    h = torch.full((1, 3, 5, 9), -1e4)
+    h[0, 0, 0, 8] = 0.0  # top right
+    h[0, 1, 4, 0] = 0.0  # bottom left
+    h[0, 2, 2, 2] = h[0, 2, 2, 3] = 0.0  # two neighbours on the middle row: columns -0.5 and -0.25
+    uv = foretac.spatial_softmax(h, torch.zeros(()))
+    assert torch.allclose(uv[0], torch.tensor([[1.0, -1.0], [-1.0, 1.0], [-0.375, 0.0]]), atol=1e-6)
+    assert foretac.spatial_softmax(torch.zeros(2, 4, 6, 6), torch.zeros(())).abs().max() < 1e-6
+    ramp = torch.arange(9.0).expand(1, 1, 5, 9)  # brighter to the right
+    u_cool, u_hot = (foretac.spatial_softmax(ramp, torch.tensor(b))[0, 0, 0] for b in (-3.0, 1.0))
+    assert 0 < u_cool < u_hot < 1
+
+
+def test_keypoint_token_follows_a_shifted_object_of_its_view():
+    """With vision_keypoints, each view gets one more token (after its patches) made from the stem's
+    keypoints: moving a bright square a few pixels within one patch moves the keypoints of its own view
+    (so the token changes), not the other view's; with 0 keypoints the layout is the plain one."""
+    cfg = make_cfg("vla", "model.image_size=64", "model.vision_keypoints=4").model
+    enc = seeded(0, lambda: foretac.VisionEncoder(cfg).eval())
+    side, V = cfg.image_size // cfg.patch_size, cfg.n_cams
+    img = torch.zeros(1, V, 3, 64, 64, dtype=torch.uint8)
+    img[0, 1, :, 20:26, 18:24] = 255  # view 1: a 6-px square inside patch (1, 1)
+    shifted = torch.roll(img, 6, dims=-1)  # 6 px to the right, still inside patch (1, 1)
+    assert enc(img).shape == (1, V * (side ** 2 + 1), cfg.width)
+
+    def keypoints(x):  # [V, K_kp, 2]: the stem up to the keypoints' map, their heads, the spatial softmax
+        feat = enc.stem[:enc.kp_at](x[0].float().div(127.5).sub(1.0))
+        return foretac.spatial_softmax(enc.kp_conv(feat), enc.kp_log_beta)
+
+    a, b = keypoints(img), keypoints(shifted)
+    assert torch.equal(a[0], b[0])  # view 0 is unchanged
+    assert (b[1, :, 0] - a[1, :, 0]).abs().max() > 1e-3  # view 1's keypoints moved along u
+    z_a, z_b = enc(img)[0].view(V, -1, cfg.width), enc(shifted)[0].view(V, -1, cfg.width)
+    assert (z_a[1, -1] - z_b[1, -1]).norm() > 0 and torch.equal(z_a[0], z_b[0])
+    plain = make_cfg("vla", "model.image_size=64").model
+    assert foretac.VisionEncoder(plain)(img).shape == (1, V * side ** 2, cfg.width)
+    with pytest.raises(UserError, match="vision_keypoints 4 needs vision_stem 'conv'"):
+        make_cfg("vla", "model.vision_stem=patch", "model.vision_keypoints=4")
+
+
+def test_keypoint_readout_trains():
+    """One optimizer step of a model with keypoints moves the keypoint heads (gradient reaches them)."""
+    model = make_model("foretac", "model.vision_keypoints=4")
+    batch = make_batch(model.cfg)
+    loss, _ = model.loss(batch, 0.5, generator=gen(0))
+    loss.backward()
+    enc = model.backbone.vision
+    assert enc.kp_conv.weight.grad.abs().sum() > 0 and enc.kp_log_beta.grad is not None
+
+
 @pytest.mark.parametrize("encoding", ["linear", "bins", "bins+linear"])
 def test_state_within_one_bin_reaches_the_prefix_only_with_a_linear_state_encoding(encoding):
     """Two states in the same 256-bin cell differ in z_VL only through the continuous part."""
