@@ -90,7 +90,7 @@ class ModelConfig:
     stem_channels: tuple[int, ...] = (8, 16, 32)  # output channels of the conv stem's stride-2 3×3
     #   convolutions, one entry per convolution (each halves the resolution); narrow, so that the stem
     #   stays a small part of a training step on a CPU
-    vision_keypoints: int = 0  # K_kp: spatial-softmax keypoints per view (Levine et al. 2016, the readout of
+    vision_keypoints: int = 0  # Kp: spatial-softmax keypoints per view (Levine et al. 2016, the readout of
     #   robomimic's and Diffusion Policy's image encoders), read from the conv stem's feature map at 1/4 of the
     #   image (after its second convolution); their expected image coordinates become one more token per view,
     #   so that where an object lies in the wrist view reaches the backbone as numbers rather than as which of

@@ -53,7 +53,7 @@ Tensor axis glossary; the shape comments of every file of the project use these 
     B       batch                          T   time steps of an episode
     N       rows of a dataset              V   camera views (2: external, wrist)
     C       colour channels (3)            Hi, Wi  image height, width
-    P       patches (image tokens) per view, each p × p pixels
+    P       patches (image tokens) per view, each p × p pixels; Kp spatial-softmax keypoints per view
     L       token sequence length; named kinds: Lt instruction, Lc tactile tokens, Lk attention keys,
             Lp the whole prefix
     D       model width                    E   action-expert width
@@ -229,7 +229,7 @@ class VisionEncoder(nn.Module):
             x = x.view(B * V, C, Hi, Wi)
             for i, layer in enumerate(self.stem):
                 if self.n_kp and i == self.kp_at:
-                    uv = spatial_softmax(self.kp_conv(x), self.kp_log_beta)  # [B·V, K_kp, 2]
+                    uv = spatial_softmax(self.kp_conv(x), self.kp_log_beta)  # [B·V, Kp, 2]
                 x = layer(x)
             x = x.flatten(2).transpose(1, 2) + self.pos  # [B·V, P, D]
             if self.n_kp:
@@ -242,23 +242,24 @@ class VisionEncoder(nn.Module):
 
 
 def spatial_softmax(heat: torch.Tensor, log_beta: torch.Tensor) -> torch.Tensor:
-    """Expected image coordinates of each channel's softmax over its pixels (Levine et al. 2016, Eq. 3).
+    """Expected image coordinates of each channel's softmax over its pixels (the spatial softmax of
+    Levine et al. 2016, "End-to-end training of deep visuomotor policies"; not part of the paper's model).
 
-    | tensor   | shape         | meaning                                                        |
-    |----------|---------------|----------------------------------------------------------------|
-    | heat     | [N, K, h, w]  | K heat maps                                                    |
-    | log_beta | []            | log inverse temperature: larger -> the softmax nearer an argmax |
-    | return   | [N, K, 2]     | (u, v) in [-1, 1]: u left -> right (columns), v top -> bottom  |
+    | tensor   | shape            | meaning                                                         |
+    |----------|------------------|-----------------------------------------------------------------|
+    | heat     | [B·V, Kp, h, w]  | Kp heat maps of each image                                      |
+    | log_beta | []               | log inverse temperature: larger -> the softmax nearer an argmax |
+    | return   | [B·V, Kp, 2]     | (u, v) in [-1, 1]: u left -> right (columns), v top -> bottom   |
 
     Pixel centres lie at linspace(-1, 1), so a one-hot map returns its pixel's coordinates exactly and a
     flat map returns (0, 0). Computed in float32 whatever the autocast precision.
     """
-    N, K, h, w = heat.shape
-    prob = torch.softmax(heat.float().flatten(2) * log_beta.float().exp(), dim=-1).view(N, K, h, w)
+    h, w = heat.shape[-2:]
+    prob = torch.softmax(heat.float().flatten(2) * log_beta.float().exp(), dim=-1).view(heat.shape)
     cols = torch.linspace(-1.0, 1.0, w, device=heat.device)  # [w]
     rows = torch.linspace(-1.0, 1.0, h, device=heat.device)  # [h]
-    u = (prob.sum(2) * cols).sum(-1)  # [N, K], the column marginal against column coordinates
-    v = (prob.sum(3) * rows).sum(-1)  # [N, K]
+    u = (prob.sum(2) * cols).sum(-1)  # [B·V, Kp], the column marginal against column coordinates
+    v = (prob.sum(3) * rows).sum(-1)  # [B·V, Kp]
     return torch.stack([u, v], dim=-1)
 
 
