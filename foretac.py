@@ -233,7 +233,7 @@ class VisionEncoder(nn.Module):
                 x = layer(x)
             x = x.flatten(2).transpose(1, 2) + self.pos  # [B·V, P, D]
             if self.n_kp:
-                kp = self.kp_proj(uv.flatten(1).to(x.dtype))[:, None] + self.kp_pos  # [B·V, 1, D]
+                kp = self.kp_proj(uv.flatten(1))[:, None] + self.kp_pos  # [B·V, 1, D]
                 x = torch.cat([x, kp], dim=1)  # [B·V, P+1, D]
         for blk in self.blocks:
             x = blk(x)
