@@ -291,15 +291,20 @@ def merge_folders(sources: Sequence[str | os.PathLike], out: str | os.PathLike,
     """
     if len({os.path.realpath(f) for f in sources}) < len(sources):
         raise UserError("merge was given one data folder twice; pass each folder once.")
-    metas = [read_metadata(f) for f in sources]
+    return _merge([read_metadata(f) for f in sources], out, episodes, sim_defaults)
+
+
+def _merge(metas: list[dict], out: str | os.PathLike, episodes: int | Sequence[int | None] | None,
+           sim_defaults: dict | None) -> dict:
+    """`merge_folders` on the sources' metadata, read once by the caller."""
     if len(metas) < 2:
         raise UserError("merge needs at least two data folders; pass them as --data A,B.")
     for m in metas:
         if isinstance(m.get("sim_config"), dict) and sim_defaults:
             m["sim_config"] = json.loads(json.dumps({**sim_defaults, **m["sim_config"]}))
-    counts = [episodes] * len(sources) if episodes is None or isinstance(episodes, int) else list(episodes)
-    if len(counts) != len(sources):
-        raise UserError(f"--episodes gives {len(counts)} counts for {len(sources)} data folders; give one count, "
+    counts = [episodes] * len(metas) if episodes is None or isinstance(episodes, int) else list(episodes)
+    if len(counts) != len(metas):
+        raise UserError(f"--episodes gives {len(counts)} counts for {len(metas)} data folders; give one count, "
                         f"or one per folder in the order of --data.")
     if any(n is not None and n < 1 for n in counts):
         raise UserError(f"--episodes must be >= 1, got {','.join(str(n) for n in counts)}.")
@@ -315,17 +320,7 @@ def merge_folders(sources: Sequence[str | os.PathLike], out: str | os.PathLike,
             if where:
                 raise UserError(f"'{m['folder']}' has {where}={b!r} but '{first['folder']}' has {a!r}; "
                                 f"merge only folders collected on the same cell with the same teacher.")
-    tasks = sorted({e["task"] for m in metas for e in m["episodes"]})
-    chosen: list[tuple[int, dict]] = []  # (source index, episode entry)
-    for i, (m, n) in enumerate(zip(metas, counts)):
-        for task in tasks:
-            eps = sorted((e for e in m["episodes"] if e["task"] == task), key=lambda e: e["seed"])
-            if not eps and any(e["task"] != task for e in m["episodes"]):
-                continue  # a folder of other tasks (one task collected with its own settings) gives none of this one
-            if n is not None and len(eps) < n:
-                raise UserError(f"'{m['folder']}' holds {len(eps)} episodes of {task}, fewer than the {n} asked "
-                                f"of it (--episodes); ask for fewer or collect more.")
-            chosen += [(i, e) for e in eps[:n]]
+    chosen = merge_selection(metas, counts)
     names = [e["file"] for _, e in chosen]
     clash = sorted({n for n in names if names.count(n) > 1})
     if clash:
@@ -396,11 +391,46 @@ def merge_once(sources: Sequence[str | os.PathLike], into: str | os.PathLike, co
     """`merge_folders(sources, into, counts)` unless `into` already holds that very merge (`check_merged`,
     with the sources' recorded settings), so that a resumed job reuses it and one with other data is
     refused. -> whether the merge ran."""
-    settings = [read_metadata(f).get("settings") for f in sources]
-    if check_merged(into, sources, counts, settings):
+    if len({os.path.realpath(f) for f in sources}) < len(sources):
+        raise UserError("merge was given one data folder twice; pass each folder once.")
+    metas = [read_metadata(f) for f in sources]
+    if check_merged(into, sources, counts, [m.get("settings") for m in metas]):
+        # The same sources and counts, but a source may have grown since (a task collected into it later):
+        # the merge is reused only if it holds exactly the episodes the sources would give now.
+        want = sorted(e["file"] for _, e in merge_selection(metas, list(counts)))
+        have = sorted(e["file"] for e in read_metadata(into)["episodes"])
+        if want != have:
+            odd = sorted(set(want) ^ set(have))[0]
+            raise UserError(f"'{into}' was merged before its sources changed: they now give {len(want)} episodes, it "
+                            f"holds {len(have)} ('{odd}' is in one and not the other); delete '{into}' or pass another "
+                            f"--out, and rerun.")
         return False
-    merge_folders(sources, into, list(counts), sim_defaults=sim_defaults)
+    _merge(metas, into, list(counts), sim_defaults)
     return True
+
+
+def merge_selection(metas: Sequence[dict], counts: Sequence[int | None]) -> list[tuple[int, dict]]:
+    """The episodes a merge takes: of every task any source holds, the first `counts[i]` by seed of
+    source i (all for None); a source with none of a task but others gives none of it.
+
+    | argument / return | length | meaning                                                          |
+    |-------------------|--------|------------------------------------------------------------------|
+    | metas             | S      | each source's `read_metadata` dict                               |
+    | counts            | S      | episodes a task from each source, None = all                     |
+    | return            | N      | (source index, episode entry), by source, then task, then seed   |
+    """
+    tasks = sorted({e["task"] for m in metas for e in m["episodes"]})
+    chosen: list[tuple[int, dict]] = []  # (source index, episode entry)
+    for i, (m, n) in enumerate(zip(metas, counts)):
+        for task in tasks:
+            eps = sorted((e for e in m["episodes"] if e["task"] == task), key=lambda e: e["seed"])
+            if not eps and any(e["task"] != task for e in m["episodes"]):
+                continue  # a folder of other tasks (one task collected with its own settings) gives none of this one
+            if n is not None and len(eps) < n:
+                raise UserError(f"'{m['folder']}' holds {len(eps)} episodes of {task}, fewer than the {n} asked "
+                                f"of it (--episodes); ask for fewer or collect more.")
+            chosen += [(i, e) for e in eps[:n]]
+    return chosen
 
 
 def metadata_files(meta: dict) -> list[Path]:

@@ -1017,6 +1017,13 @@ def test_merge_once_reuses_the_same_merge_and_refuses_another(tmp_path):
     assert data.merge_once([moved / "a", moved / "b"], ab, [1, 1]) is False
     with pytest.raises(UserError, match="was merged from other data"):
         data.check_merged(ab, [moved / "a", moved / "b"], [1, 1])  # the paths alone no longer match
+    grown = tmp_path / "grown"  # a source that gained a task since the merge (collected into it later)
+    shutil.copytree(a, grown / "a")
+    shutil.copytree(b, grown / "b")
+    collect.collect(["chip"], 2, grown / "a", seed=0, image_size=IMG, progress=False, env_factory=fake_factory)
+    with pytest.raises(UserError, match="merged before its sources changed: they now give 3 episodes, it holds 2"):
+        data.merge_once([grown / "a", grown / "b"], ab, [1, 1])
+    assert (ab / "meta.json").read_text() == merged
     meta = json.loads((b / "meta.json").read_text())
     meta["settings"]["seed"] = 7  # b now holds other data than it did when merged
     (b / "meta.json").write_text(json.dumps(meta))
