@@ -18,7 +18,8 @@ What it runs, in order (every stage resumes if rerun; a finished one is reused, 
    preset's `headline_seeds`;
 4. closed-loop evaluation on the same unseen seeds (`evaluate.eval_seed`), `normal` for every run and
    `low_light` / `clutter` for the first seed of `vla`, `gate` and `foretac` (Fig. 6's three models);
-5. the report, into `--report` (default `out`): `table1.md`, `table2.md` (Tables I and II, the paper's
+5. the report, into `--report` (default `out/report_<protocol>`, so that both protocols' reports can
+   share one `out`, its data and its driver): `table1.md`, `table2.md` (Tables I and II, the paper's
    real-robot numbers beside ours), `robustness.md` + `robustness.png` (Fig. 6), `forecast.png`
    (Fig. 4: predicted against measured pad changes at +5..+20 over a contact transition),
    `forecast_mae.json`, `failures.md` and `bench.json` (every number, the configs, the commit and each
@@ -229,7 +230,8 @@ def bench(preset_name: str, out_dir: str | Path, protocol: str = "paper", train_
     output_dir(out, "bench")
     report: dict[str, Any] = {"preset": preset_name, "preset_settings": dataclasses.asdict(preset), "protocol": protocol,
                               "train_seeds": train_seeds, "commit": _commit(), "wall_s": {}, "runs": {}}
-    old = read_json_or_none(out / "bench.json")  # an earlier call's report: its stage times survive a resume
+    state = out / "runs" / protocol / "bench.json"  # this protocol's report so far, rewritten after every run
+    old = read_json_or_none(state)  # an earlier call's report: its stage times survive a resume
     t0 = time.perf_counter()
     round_on = data_dir is None and driver_cfg is not None  # a folder given with --data is used as it is
     if data_dir is None:
@@ -267,7 +269,8 @@ def bench(preset_name: str, out_dir: str | Path, protocol: str = "paper", train_
         report["wall_s"]["base_vla"] = old.get("wall_s", {}).get("base_vla") if reused and old else round(time.perf_counter() - t0, 1)
 
     def save_report() -> None:
-        atomic_write_text(out / "bench.json", json.dumps(report, indent=2))
+        state.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(state, json.dumps(report, indent=2))
 
     for (v, k), cfg in plan.items():
         run = out / "runs" / protocol / v / f"seed{k}"
@@ -291,7 +294,7 @@ def bench(preset_name: str, out_dir: str | Path, protocol: str = "paper", train_
         save_report()
     report["wall_s"]["total_runs"] = round(sum(e["wall_s"]["train"] + e["wall_s"]["eval"] for e in report["runs"].values()), 1)
     save_report()
-    write_report(report, Path(report_dir) if report_dir else out)
+    write_report(report, Path(report_dir) if report_dir else out / f"report_{protocol}")
     return report
 
 

@@ -206,7 +206,7 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--variants", default="all", help="comma-separated, from " + ", ".join(VARIANTS) + ", or all")
     p.add_argument("--data", default=None, help="a folder written by `collect` to use instead of collecting one")
     p.add_argument("--out", default=None, help="folder for data, runs and the report (default runs/bench_<preset>)")
-    p.add_argument("--report", default=None, help="folder for the report files (default: --out)")
+    p.add_argument("--report", default=None, help="folder for the report files (default: <--out>/report_<protocol>)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config overrides for every run")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument("--no-progress", action="store_true")

@@ -263,9 +263,10 @@ def test_bench_quick_preset_end_to_end_writes_every_report_file_and_resumes(tmp_
     """`bench --preset quick` through the CLI: collect, experts, the base vla, every variant (the headline
     pair with two seeds), evaluation, the report; a second call reuses everything; other settings are refused."""
     out = tmp_path / "bench"
+    rpt = out / "report_paper"  # the report of the default protocol
     assert cli.main(["bench", "--preset", "quick", "--out", str(out), "--no-progress"]) == 0
     capsys.readouterr()
-    rep = json.loads((out / "bench.json").read_text())
+    rep = json.loads((rpt / "bench.json").read_text())
     from common import VARIANTS
     assert set(rep["runs"]) == {f"{v}/seed{k}" for v in VARIANTS for k in ((0, 1) if v in ("foretac", "vla") else (0,))}
     assert rep["protocol"] == "paper" and rep["base_vla"]["train"]["step"] == 4
@@ -291,21 +292,21 @@ def test_bench_quick_preset_end_to_end_writes_every_report_file_and_resumes(tmp_
     assert set(rep["runs"]["gate/seed0"]["eval"]) == {"normal", "low_light", "clutter"}
     assert set(rep["runs"]["foretac/seed1"]["eval"]) == {"normal"}
     for name in ("table1.md", "table2.md", "robustness.md", "failures.md"):
-        text = (out / name).read_text()
+        text = (rpt / name).read_text()
         assert text.startswith("# ") and "| peg | chip | cap | wipe |" in text, name
-    thirds = (out / "failures.md").read_text().split("Successes in the low, middle and high third")[1]
+    thirds = (rpt / "failures.md").read_text().split("Successes in the low, middle and high third")[1]
     row = next(line for line in thirds.splitlines() if line.startswith("| `foretac` |"))
     cells = [c.split(" · ") for c in row.strip("| ").split(" | ")[1:]]
     assert len(cells) == 4 and all(len(c) == 3 for c in cells)
     assert sum(int(x.split("/")[1]) for c in cells for x in c if x != "–") == 2 * 4  # 2 seeds x 4 tasks x 1 trial
-    t1 = (out / "table1.md").read_text()
+    t1 = (rpt / "table1.md").read_text()
     assert "(20/20)" in t1 and "`act`" in t1 and "scripted `tactile` teacher" in t1  # paper beside ours, experts
     assert "collected with a `foretac` driver (seed 0) taking 5% of the steps" in t1
-    assert "`concat`" in (out / "table2.md").read_text() and "`act`" not in (out / "table2.md").read_text()
-    fm = json.loads((out / "forecast_mae.json").read_text())
+    assert "`concat`" in (rpt / "table2.md").read_text() and "`act`" not in (rpt / "table2.md").read_text()
+    fm = json.loads((rpt / "forecast_mae.json").read_text())
     assert fm["paper_heldout_mae"] == 6.48e-3 and "foretac/seed0" in fm["runs"] and fm["figure"]["episode"]
     for png in ("robustness.png", "forecast.png"):
-        assert (out / png).read_bytes()[:4] == b"\x89PNG"
+        assert (rpt / png).read_bytes()[:4] == b"\x89PNG"
     stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*.pt")}
     episodes = {p: p.read_text() for p in out.rglob("*.jsonl")}  # evaluations' episodes, collections' attempts
     merged = (out / "data_mixed" / "meta.json").read_text()
@@ -313,11 +314,20 @@ def test_bench_quick_preset_end_to_end_writes_every_report_file_and_resumes(tmp_
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*.pt")} == stamps
     assert {p: p.read_text() for p in out.rglob("*.jsonl")} == episodes
     assert (out / "data_mixed" / "meta.json").read_text() == merged
-    again = json.loads((out / "bench.json").read_text())
+    again = json.loads((rpt / "bench.json").read_text())
     assert again["data"]["onpolicy"]["reused"] and again["wall_s"]["onpolicy"] == rep["wall_s"]["onpolicy"]
     capsys.readouterr()
     assert cli.main(["bench", "--preset", "quick", "--out", str(out), "--set", "train.lr=1e-3", "--no-progress"]) == 2
     assert "other settings" in capsys.readouterr().err
+    # the other protocol into the same folder: the same data and driver, its own runs and report
+    report = (rpt / "bench.json").read_text()
+    assert cli.main(["bench", "--preset", "quick", "--protocol", "scratch", "--variants", "film", "--out", str(out),
+                     "--no-progress"]) == 0
+    scratch = json.loads((out / "report_scratch" / "bench.json").read_text())
+    assert scratch["protocol"] == "scratch" and set(scratch["runs"]) == {"film/seed0"}
+    assert scratch["runs"]["film/seed0"]["config"]["train"]["init"] is None
+    assert scratch["data"]["folder"] == str(out / "data_mixed") and scratch["data"]["onpolicy"]["reused"]
+    assert (rpt / "bench.json").read_text() == report and (out / "runs" / "paper" / "bench.json").is_file()
     # a merged folder whose sources are not those the round has now is refused, not trained on
     meta = json.loads((out / "data_mixed" / "meta.json").read_text())
     meta["settings"]["merged"][1]["settings"]["policy"]["sha256"] = "0" * 64
