@@ -321,10 +321,6 @@ def _merge(metas: list[dict], out: str | os.PathLike, episodes: int | Sequence[i
                 raise UserError(f"'{m['folder']}' has {where}={b!r} but '{first['folder']}' has {a!r}; "
                                 f"merge only folders collected on the same cell with the same teacher.")
     chosen = merge_selection(metas, counts)
-    names = [e["file"] for _, e in chosen]
-    clash = sorted({n for n in names if names.count(n) > 1})
-    if clash:
-        raise UserError(f"the folders share the episode file '{clash[0]}'; collect them with different --seed values.")
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise UserError(f"--out '{out}' already exists and is not an empty folder; pass a new folder.")
@@ -389,15 +385,20 @@ def check_merged(into: str | os.PathLike, sources: Sequence[str | os.PathLike], 
 def merge_once(sources: Sequence[str | os.PathLike], into: str | os.PathLike, counts: Sequence[int | None],
                sim_defaults: dict | None = None) -> bool:
     """`merge_folders(sources, into, counts)` unless `into` already holds that very merge (`check_merged`,
-    with the sources' recorded settings), so that a resumed job reuses it and one with other data is
-    refused. -> whether the merge ran."""
+    with the sources' recorded settings, and the very episode files the sources would give now), so that a
+    resumed job reuses it and one with other data, or with sources grown or shrunk since, is refused.
+    -> whether the merge ran."""
     if len({os.path.realpath(f) for f in sources}) < len(sources):
         raise UserError("merge was given one data folder twice; pass each folder once.")
     metas = [read_metadata(f) for f in sources]
     if check_merged(into, sources, counts, [m.get("settings") for m in metas]):
         # The same sources and counts, but a source may have grown since (a task collected into it later):
         # the merge is reused only if it holds exactly the episodes the sources would give now.
-        want = sorted(e["file"] for _, e in merge_selection(metas, list(counts)))
+        try:
+            want = sorted(e["file"] for _, e in merge_selection(metas, list(counts)))
+        except UserError as e:  # a source that shrank since
+            raise UserError(f"'{into}' was merged from sources that changed since ({e}); delete '{into}' or pass "
+                            f"another --out, and rerun.") from None
         have = sorted(e["file"] for e in read_metadata(into)["episodes"])
         if want != have:
             odd = sorted(set(want) ^ set(have))[0]
@@ -411,7 +412,8 @@ def merge_once(sources: Sequence[str | os.PathLike], into: str | os.PathLike, co
 
 def merge_selection(metas: Sequence[dict], counts: Sequence[int | None]) -> list[tuple[int, dict]]:
     """The episodes a merge takes: of every task any source holds, the first `counts[i]` by seed of
-    source i (all for None); a source with none of a task but others gives none of it.
+    source i (all for None); a source with none of a task but others gives none of it. Too few episodes
+    of a task, or one file name from two sources, is a UserError.
 
     | argument / return | length | meaning                                                          |
     |-------------------|--------|------------------------------------------------------------------|
@@ -430,6 +432,10 @@ def merge_selection(metas: Sequence[dict], counts: Sequence[int | None]) -> list
                 raise UserError(f"'{m['folder']}' holds {len(eps)} episodes of {task}, fewer than the {n} asked "
                                 f"of it (--episodes); ask for fewer or collect more.")
             chosen += [(i, e) for e in eps[:n]]
+    names = [e["file"] for _, e in chosen]
+    clash = sorted({n for n in names if names.count(n) > 1})
+    if clash:
+        raise UserError(f"the folders share the episode file '{clash[0]}'; collect them with different --seed values.")
     return chosen
 
 

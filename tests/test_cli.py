@@ -320,14 +320,15 @@ def test_bench_quick_preset_end_to_end_writes_every_report_file_and_resumes(tmp_
     assert cli.main(["bench", "--preset", "quick", "--out", str(out), "--set", "train.lr=1e-3", "--no-progress"]) == 2
     assert "other settings" in capsys.readouterr().err
     # the other protocol into the same folder: the same data and driver, its own runs and report
-    report = (rpt / "bench.json").read_text()
+    report, state = (rpt / "bench.json").read_text(), (out / "runs" / "paper" / "bench.json").read_text()
     assert cli.main(["bench", "--preset", "quick", "--protocol", "scratch", "--variants", "film", "--out", str(out),
                      "--no-progress"]) == 0
     scratch = json.loads((out / "report_scratch" / "bench.json").read_text())
     assert scratch["protocol"] == "scratch" and set(scratch["runs"]) == {"film/seed0"}
     assert scratch["runs"]["film/seed0"]["config"]["train"]["init"] is None
     assert scratch["data"]["folder"] == str(out / "data_mixed") and scratch["data"]["onpolicy"]["reused"]
-    assert (rpt / "bench.json").read_text() == report and (out / "runs" / "paper" / "bench.json").is_file()
+    assert (rpt / "bench.json").read_text() == report and (out / "runs" / "paper" / "bench.json").read_text() == state
+    assert json.loads((out / "runs" / "scratch" / "bench.json").read_text()) == scratch
     # a merged folder whose sources are not those the round has now is refused, not trained on
     meta = json.loads((out / "data_mixed" / "meta.json").read_text())
     meta["settings"]["merged"][1]["settings"]["policy"]["sha256"] = "0" * 64

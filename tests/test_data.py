@@ -996,8 +996,9 @@ def test_merge_takes_the_first_episodes_of_each_folder_and_refuses_what_does_not
 
 
 def test_merge_once_reuses_the_same_merge_and_refuses_another(tmp_path):
-    """merge_once merges once and then reuses the folder; other counts, other folders or a source whose
-    recorded settings changed since are refused, and check_merged alone needs no source to exist."""
+    """merge_once merges once and then reuses the folder; other counts, other folders, a source whose
+    recorded settings changed since or one that gained a task since are refused, and check_merged alone
+    needs no source to exist."""
     a, b = tmp_path / "a", tmp_path / "b"
     for folder, seed in ((a, 0), (b, 1)):
         collect.collect(["peg"], 2, folder, seed=seed, image_size=IMG, progress=False, env_factory=fake_factory)
