@@ -95,6 +95,12 @@ class ModelConfig:
     #   image (after its second convolution); their expected image coordinates become one more token per view,
     #   so that where an object lies in the wrist view reaches the backbone as numbers rather than as which of
     #   the 4×4 patches it falls in. Deviation: SigLIP has no such readout; 0 turns it off
+    image_norm: Literal["fixed", "per_image"] = "fixed"  # how pixels enter the encoder: "fixed" maps 0..255
+    #   to [-1, 1]; "per_image" subtracts each view's own mean and divides by its own standard deviation (over
+    #   its pixels and channels), so that a darker or brighter picture of the same scene (the `low_light`
+    #   condition's gain) gives the same input. Deviation: SigLIP normalizes with fixed constants, but it was
+    #   pretrained on pictures under every lighting; an encoder trained from scratch on one brightness has not
+    #   seen another
     image_shift: int = 2  # training augmentation: each view is translated by up to ± this many pixels
     #   (replicate padding, as in DrQ / Diffusion Policy's random crop); 0 turns it off
     vit_layers: int = 2  # per-view ViT blocks

@@ -192,7 +192,7 @@ class VisionEncoder(nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.p, self.stem_kind = cfg.patch_size, cfg.vision_stem
+        self.p, self.stem_kind, self.image_norm = cfg.patch_size, cfg.vision_stem, cfg.image_norm
         n_patches = (cfg.image_size // cfg.patch_size) ** 2
         if cfg.vision_stem == "patch":
             self.patch = nn.Linear(3 * cfg.patch_size ** 2, cfg.width)
@@ -220,7 +220,7 @@ class VisionEncoder(nn.Module):
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         B, V, C, Hi, Wi = images.shape
         p = self.p
-        x = images.float().div(127.5).sub(1.0)  # uint8 -> [-1, 1]
+        x = normalize_images(images, self.image_norm)  # [B, V, C, Hi, Wi]
         if self.stem_kind == "patch":
             x = x.view(B * V, C, Hi // p, p, Wi // p, p).permute(0, 2, 4, 1, 3, 5)  # [B·V, Hi/p, Wi/p, C, p, p]
             x = self.patch(x.reshape(B * V, -1, C * p * p))  # [B·V, P, D]
@@ -239,6 +239,21 @@ class VisionEncoder(nn.Module):
             x = blk(x)
         x = self.norm(x).view(B, V, -1, x.shape[-1]) + self.view  # [B, V, P(+1), D]
         return x.flatten(1, 2)  # [B, V·P(+1), D]
+
+
+def normalize_images(images: torch.Tensor, mode: str) -> torch.Tensor:
+    """uint8 [B, V, C, Hi, Wi] -> float [B, V, C, Hi, Wi], the encoder's input (`model.image_norm`).
+
+    "fixed": 0..255 -> [-1, 1]. "per_image": each view minus its mean over (C, Hi, Wi), divided by its
+    standard deviation there plus one grey level (a uniform view stays zero instead of amplifying its noise).
+    The second is invariant to a gain: views g·x give the same input for any g > 0, up to uint8 rounding.
+    """
+    x = images.float()
+    if mode == "fixed":
+        return x.div(127.5).sub(1.0)
+    mean = x.mean(dim=(2, 3, 4), keepdim=True)  # [B, V, 1, 1, 1]
+    std = x.std(dim=(2, 3, 4), keepdim=True)  # [B, V, 1, 1, 1]
+    return (x - mean) / (std + 1.0)
 
 
 def spatial_softmax(heat: torch.Tensor, log_beta: torch.Tensor) -> torch.Tensor:

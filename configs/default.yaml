@@ -12,6 +12,7 @@ model:
   stem_channels: [8, 16, 32]
   vision_keypoints: 0
   image_shift: 2
+  image_norm: fixed
   vit_layers: 2
   vl_layers: 2
   state_encoding: linear

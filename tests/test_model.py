@@ -746,6 +746,33 @@ def test_keypoint_readout_trains():
     assert enc.kp_conv.weight.grad.abs().sum() > 0 and enc.kp_log_beta.grad is not None
 
 
+def test_per_image_normalization_makes_the_encoder_blind_to_a_gain():
+    """model.image_norm=per_image: views at 0.3 of their brightness (the low_light condition's gain, without
+    its noise) enter the encoder nearly as they were and give nearly the same tokens; with the fixed
+    normalization they do not; a uniform view enters as zeros, not as amplified rounding."""
+    img = torch.randint(0, 256, (2, 2, 3, 32, 32), generator=gen(0), dtype=torch.uint8)  # [B, V, C, Hi, Wi]
+    dark = (img.float() * 0.3).round().to(torch.uint8)
+    x, x_dark = foretac.normalize_images(img, "per_image"), foretac.normalize_images(dark, "per_image")
+    assert x.shape == img.shape and (x - x_dark).abs().max() < 0.1
+    assert x.mean(dim=(2, 3, 4)).abs().max() < 1e-4 and (x.std(dim=(2, 3, 4)) - 1).abs().max() < 0.02
+    assert (foretac.normalize_images(img, "fixed") - foretac.normalize_images(dark, "fixed")).abs().max() > 1.0
+    flat = torch.full((1, 1, 3, 8, 8), 77, dtype=torch.uint8)
+    assert torch.equal(foretac.normalize_images(flat, "per_image"), torch.zeros(1, 1, 3, 8, 8))
+    diffs = {}
+    for mode in ("fixed", "per_image"):
+        cfg = make_cfg("vla", f"model.image_norm={mode}").model
+        enc = seeded(0, lambda: foretac.VisionEncoder(cfg).eval())
+        size = cfg.image_size
+        a = torch.nn.functional.interpolate(img[:, 0].float(), size=size).round().to(torch.uint8)[:, None]
+        a = a.expand(-1, cfg.n_cams, -1, -1, -1)
+        a_dark = (a.float() * 0.3).round().to(torch.uint8)
+        with torch.no_grad():
+            diffs[mode] = float((enc(a) - enc(a_dark)).norm() / enc(a).norm())
+    assert diffs["per_image"] < 0.2 * diffs["fixed"], diffs
+    with pytest.raises(UserError, match="image_norm"):
+        make_cfg("vla", "model.image_norm=auto")
+
+
 @pytest.mark.parametrize("encoding", ["linear", "bins", "bins+linear"])
 def test_state_within_one_bin_reaches_the_prefix_only_with_a_linear_state_encoding(encoding):
     """Two states in the same 256-bin cell differ in z_VL only through the continuous part."""
