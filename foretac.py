@@ -246,7 +246,8 @@ def normalize_images(images: torch.Tensor, mode: str) -> torch.Tensor:
 
     "fixed": 0..255 -> [-1, 1]. "per_image": each view minus its mean over (C, Hi, Wi), divided by its
     standard deviation there plus one grey level (a uniform view stays zero instead of amplifying its noise).
-    The second is invariant to a gain: views g·x give the same input for any g > 0, up to uint8 rounding.
+    The second is nearly blind to a gain: a view g·x enters as x does, but for uint8 rounding and the one
+    grey level (at g = 0.3, the `low_light` gain, inputs differ by under 0.1 where they span about ±1.7).
     """
     x = images.float()
     if mode == "fixed":
