@@ -289,9 +289,13 @@ def merge_folders(sources: Sequence[str | os.PathLike], out: str | os.PathLike,
     `sim_defaults` (the fields of `sim.SimConfig()`) fills the cell fields that a folder collected by older
     code lacks, so that the cells compare field by field and the merged folder records the whole cell.
     """
+    _check_distinct(sources)
+    return _merge([read_metadata(f) for f in sources], out, episodes, sim_defaults)
+
+
+def _check_distinct(sources: Sequence[str | os.PathLike]) -> None:
     if len({os.path.realpath(f) for f in sources}) < len(sources):
         raise UserError("merge was given one data folder twice; pass each folder once.")
-    return _merge([read_metadata(f) for f in sources], out, episodes, sim_defaults)
 
 
 def _merge(metas: list[dict], out: str | os.PathLike, episodes: int | Sequence[int | None] | None,
@@ -388,8 +392,7 @@ def merge_once(sources: Sequence[str | os.PathLike], into: str | os.PathLike, co
     with the sources' recorded settings, and the very episode files the sources would give now), so that a
     resumed job reuses it and one with other data, or with sources grown or shrunk since, is refused.
     -> whether the merge ran."""
-    if len({os.path.realpath(f) for f in sources}) < len(sources):
-        raise UserError("merge was given one data folder twice; pass each folder once.")
+    _check_distinct(sources)
     metas = [read_metadata(f) for f in sources]
     if check_merged(into, sources, counts, [m.get("settings") for m in metas]):
         # The same sources and counts, but a source may have grown since (a task collected into it later):

@@ -722,7 +722,7 @@ def test_keypoint_token_follows_a_shifted_object_of_its_view():
     assert enc(img).shape == (1, V * (side ** 2 + 1), cfg.width)
 
     def keypoints(x):  # [V, Kp, 2]: the stem up to the keypoints' map, their heads, the spatial softmax
-        feat = enc.stem[:enc.kp_at](x[0].float().div(127.5).sub(1.0))
+        feat = enc.stem[:enc.kp_at](foretac.normalize_images(x, cfg.image_norm)[0])
         return foretac.spatial_softmax(enc.kp_conv(feat), enc.kp_log_beta)
 
     a, b = keypoints(img), keypoints(shifted)
