@@ -232,21 +232,30 @@ def bench(preset_name: str, out_dir: str | Path, protocol: str = "paper", train_
                               "train_seeds": train_seeds, "commit": _commit(), "wall_s": {}, "runs": {}}
     state = out / "runs" / protocol / "bench.json"  # this protocol's report so far, rewritten after every run
     old = read_json_or_none(state)  # an earlier call's report: its stage times survive a resume
+    # The data stages are shared by both protocols' calls: a reused one keeps the time of whichever ran it.
+    earlier = [r for r in (old, *(read_json_or_none(out / "runs" / p / "bench.json") for p in PROTOCOLS if p != protocol))
+               if r]
+
+    def stage_time(stage: str, t0: float, reused: bool) -> float:
+        """The stage's wall time: measured now, or, for a stage this call reused, as its earlier call measured it."""
+        then = next((r["wall_s"][stage] for r in earlier if r.get("wall_s", {}).get(stage)), None)
+        return then if reused and then else round(time.perf_counter() - t0, 1)
+
     t0 = time.perf_counter()
     round_on = data_dir is None and driver_cfg is not None  # a folder given with --data is used as it is
+    collected = 0  # attempts this call made
     if data_dir is None:
         data_dir = out / "data"
-        collect.collect(TASKS, preset.episodes, data_dir, workers=2, seed=0, progress=progress,
-                        sim_config=dict(preset.sim), image_size=image_size)
+        collected = collect.collect(TASKS, preset.episodes, data_dir, workers=2, seed=0, progress=progress,
+                                    sim_config=dict(preset.sim), image_size=image_size)["attempts_run"]
         meta = check_data(data_dir)
-    report["wall_s"]["collect"] = round(time.perf_counter() - t0, 1)
+    report["wall_s"]["collect"] = stage_time("collect", t0, collected == 0)
     onpolicy = None
     if round_on:
         t0 = time.perf_counter()
         data_dir, onpolicy = onpolicy_round(preset, out, Path(data_dir), driver_cfg, image_size, progress)
         meta = check_data(data_dir)
-        earlier = old.get("wall_s", {}).get("onpolicy") if old else None
-        report["wall_s"]["onpolicy"] = earlier if onpolicy["reused"] and earlier else round(time.perf_counter() - t0, 1)
+        report["wall_s"]["onpolicy"] = stage_time("onpolicy", t0, onpolicy["reused"])
     data_dir = Path(data_dir)
     report["data"] = {"folder": str(data_dir), "episodes": len(meta["episodes"]), "expert": meta.get("expert"),
                       "sim": meta.get("sim_config"), "onpolicy": onpolicy}
@@ -255,18 +264,19 @@ def bench(preset_name: str, out_dir: str | Path, protocol: str = "paper", train_
     t0 = time.perf_counter()
     experts_path = out / "experts.json"
     experts = read_json_or_none(experts_path)
-    if experts is None or any(c not in experts.get("tactile", {}) for c in conditions_used):
+    experts_reused = experts is not None and all(c in experts.get("tactile", {}) for c in conditions_used)
+    if not experts_reused:
         experts = run_experts(preset, conditions_used, progress)
         atomic_write_text(experts_path, json.dumps(experts, indent=2))
     report["experts"] = experts
-    report["wall_s"]["experts"] = round(time.perf_counter() - t0, 1)
+    report["wall_s"]["experts"] = stage_time("experts", t0, experts_reused)
 
     if base_cfg is not None:
         print(f"bench: the shared base vla ({base_cfg.train.steps} steps) -> {base_dir}")
         t0 = time.perf_counter()
         s, reused = train_or_reuse(data_dir, base_dir, base_cfg, progress)
         report["base_vla"] = {"config": dataclasses.asdict(base_cfg), "train": s}
-        report["wall_s"]["base_vla"] = old.get("wall_s", {}).get("base_vla") if reused and old else round(time.perf_counter() - t0, 1)
+        report["wall_s"]["base_vla"] = stage_time("base_vla", t0, reused)
 
     def save_report() -> None:
         state.parent.mkdir(parents=True, exist_ok=True)

@@ -315,7 +315,7 @@ def test_bench_quick_preset_end_to_end_writes_every_report_file_and_resumes(tmp_
     assert {p: p.read_text() for p in out.rglob("*.jsonl")} == episodes
     assert (out / "data_mixed" / "meta.json").read_text() == merged
     again = json.loads((rpt / "bench.json").read_text())
-    assert again["data"]["onpolicy"]["reused"] and again["wall_s"]["onpolicy"] == rep["wall_s"]["onpolicy"]
+    assert again["data"]["onpolicy"]["reused"] and again["wall_s"] == rep["wall_s"]  # the times of the call that ran
     capsys.readouterr()
     assert cli.main(["bench", "--preset", "quick", "--out", str(out), "--set", "train.lr=1e-3", "--no-progress"]) == 2
     assert "other settings" in capsys.readouterr().err
@@ -327,6 +327,7 @@ def test_bench_quick_preset_end_to_end_writes_every_report_file_and_resumes(tmp_
     assert scratch["protocol"] == "scratch" and set(scratch["runs"]) == {"film/seed0"}
     assert scratch["runs"]["film/seed0"]["config"]["train"]["init"] is None
     assert scratch["data"]["folder"] == str(out / "data_mixed") and scratch["data"]["onpolicy"]["reused"]
+    assert all(scratch["wall_s"][k] == rep["wall_s"][k] > 0 for k in ("collect", "onpolicy", "experts"))  # shared stages
     assert (rpt / "bench.json").read_text() == report and (out / "runs" / "paper" / "bench.json").read_text() == state
     assert json.loads((out / "runs" / "scratch" / "bench.json").read_text()) == scratch
     # a merged folder whose sources are not those the round has now is refused, not trained on
