@@ -243,7 +243,7 @@ def bench(preset_name: str, out_dir: str | Path, protocol: str = "paper", train_
 
     t0 = time.perf_counter()
     round_on = data_dir is None and driver_cfg is not None  # a folder given with --data is used as it is
-    collected = 0  # attempts this call made
+    collected = None  # attempts this call made; None: a folder given with --data, nothing collected or reused
     if data_dir is None:
         data_dir = out / "data"
         collected = collect.collect(TASKS, preset.episodes, data_dir, workers=2, seed=0, progress=progress,
